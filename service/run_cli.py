@@ -99,22 +99,29 @@ class _TerminatedEarly(Exception):
     """SIGTERM / SIGINT arrived before the daemon installed its own handlers."""
 
 
-def _terminate_early(signum: int, frame: object) -> None:
-    raise _TerminatedEarly()
-
-
 def _run(argv: Sequence[str]) -> int:
-    # until the daemon's event loop takes over the signals, a SIGTERM ends start-up cleanly
-    signal.signal(signal.SIGTERM, _terminate_early)
-    signal.signal(signal.SIGINT, _terminate_early)
+    # Until the daemon's event loop takes over the signals, a SIGTERM ends start-up cleanly.
+    # The handler raises into whatever runs at that instant (an import, pydantic building a
+    # schema), and that code may wrap the exception in its own: so the signal is also recorded,
+    # and any failure after it counts as the termination it is.
+    signalled: list[int] = []
+
+    def terminate_early(signum: int, frame: object) -> None:
+        signalled.append(signum)
+        raise _TerminatedEarly()
+
+    signal.signal(signal.SIGTERM, terminate_early)
+    signal.signal(signal.SIGINT, terminate_early)
     try:
-        return _run_daemon(argv)
-    except _TerminatedEarly:
+        return _run_daemon(argv, signalled)
+    except Exception as e:
+        if not (isinstance(e, _TerminatedEarly) or signalled):
+            raise
         print("dsplotter run: terminated while starting", file=sys.stderr)
         return 0
 
 
-def _run_daemon(argv: Sequence[str]) -> int:
+def _run_daemon(argv: Sequence[str], signalled: list[int]) -> int:
     parser = argparse.ArgumentParser(prog="dsplotter run", description="Run the control daemon.")
     parser.add_argument("--config", help="TOML file (default: the embedded default)")
     parser.add_argument("--state-dir", help="override state_dir (SQLite store)")
@@ -125,6 +132,8 @@ def _run_daemon(argv: Sequence[str]) -> int:
     try:
         cfg, warnings = validate(path)
     except ConfigFileError as e:
+        if signalled:
+            raise _TerminatedEarly() from e
         print(str(e), file=sys.stderr)
         _failed(f"invalid config {path}: " + "; ".join(e.problems))
         return exit_codes.CONFIG
@@ -138,6 +147,8 @@ def _run_daemon(argv: Sequence[str]) -> int:
     except _TerminatedEarly:
         raise
     except Exception as e:  # every start-up failure ends with the failed line
+        if signalled:  # the early handler's exception, wrapped by the code it interrupted
+            raise _TerminatedEarly() from e
         traceback.print_exc(file=sys.stderr)
         _failed(f"{type(e).__name__}: {e}")
         return exit_codes.FAILED
