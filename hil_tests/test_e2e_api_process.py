@@ -49,10 +49,22 @@ def _answers(d: DaemonProcess) -> bool:
         return False
 
 
+def _late_head_gets_408(d: DaemonProcess) -> bool:
+    """A request head left incomplete is answered 408 and closed (`api.header_timeout_s`)."""
+    host, port = d.api_url.removeprefix("http://").rsplit(":", 1)
+    with socket.create_connection((host.strip("[]"), int(port)), timeout=WAIT_S) as s:
+        s.sendall(b"GET /health HTTP/1.1\r\nHost: " + host.encode() + b"\r\nX-Slow: ")
+        got = b""
+        while chunk := s.recv(4096):
+            got += chunk
+    return got.startswith(b"HTTP/1.1 408 ") and b"api.header_timeout_s 0.5 s" in got
+
+
 def test_separate_api_process_serves_and_is_restarted_when_killed(
     sim_factory: Callable[..., SimProcess], daemon_factory: Callable[..., DaemonProcess],
 ) -> None:
-    d = daemon_factory(sim_factory(scenario()), "tcp")
+    d = daemon_factory(sim_factory(scenario()), "tcp", api={"header_timeout_s": 0.5})
+    assert _late_head_gets_408(d)
     api_pid = d.ready["api_pid"]
     assert api_pid != d.proc.pid and not _gone(api_pid)
     d.put("/recording", {"mode": "time", "interval_s": 5.0, "label": "sep"})
@@ -74,8 +86,10 @@ def test_separate_api_process_serves_and_is_restarted_when_killed(
 def test_inline_api_serves_the_same_routes(
     sim_factory: Callable[..., SimProcess], daemon_factory: Callable[..., DaemonProcess],
 ) -> None:
-    d = daemon_factory(sim_factory(scenario()), "tcp", api={"process": "inline"})
+    d = daemon_factory(sim_factory(scenario()), "tcp",
+                       api={"process": "inline", "header_timeout_s": 0.5})
     assert d.ready["api_pid"] == d.proc.pid
+    assert _late_head_gets_408(d)
     d.put("/recording", {"mode": "distance", "distance_m": 2.0, "label": "inl"})
     st = d.status()
     assert st["recording"]["mode"] == "distance" and st["recording"]["label"] == "inl"

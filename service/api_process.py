@@ -234,6 +234,7 @@ def serve_child(snap: Connection, cmd: Connection) -> int:
         cmd.send(("failed", str(e)))
         return 1
     from api.app import create_app
+    from api.header_deadline import header_deadline_protocol
     from api.stream import UVICORN_WS_OPTIONS
     from service.api_link import RemoteController
     from service.store import PointStore
@@ -242,8 +243,9 @@ def serve_child(snap: Connection, cmd: Connection) -> int:
     try:
         ctl = RemoteController(cfg, snap, cmd, store)
         app = create_app(ctl, token=init["token"])
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off",
-                                               access_log=False, **UVICORN_WS_OPTIONS))
+        server = uvicorn.Server(uvicorn.Config(
+            app, log_level="warning", lifespan="off", access_log=False,
+            http=header_deadline_protocol(cfg.api.header_timeout_s), **UVICORN_WS_OPTIONS))
 
         def parent_gone() -> None:
             server.should_exit = True

@@ -303,6 +303,9 @@ class ApiConfig(BaseModel):
     #: a request body not complete this long after it is asked for (fewer bytes than its
     #: Content-Length) is answered 408 and its connection closed (api/strict.py)
     body_timeout_s: float = Field(default=3.0, gt=0, le=60)
+    #: a request line and headers not complete this long after their first byte (or after the
+    #: connection opened) are answered 408 and the connection closed (api/header_deadline.py)
+    header_timeout_s: float = Field(default=5.0, gt=0, le=60)
     #: "separate": the API runs in a process of its own, so requests never take the control
     #: loop's interpreter lock (docs/PERFORMANCE.md, measure 5); "inline": a thread of the
     #: daemon process (one process fewer; API load then slows the loop)

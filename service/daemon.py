@@ -127,9 +127,10 @@ def rounded_rate_hz(rate_hz: float) -> int:
 class _InlineApi:
     """The API as a uvicorn server on the daemon's main thread (`api.process = "inline"`)."""
 
-    def __init__(self, app: Any, host: str, port: int) -> None:
+    def __init__(self, app: Any, host: str, port: int, header_timeout_s: float) -> None:
         self.app = app
         self.host, self.port = host, port
+        self.header_timeout_s = header_timeout_s
         self.url = ""
         self.pid = os.getpid()
         self.task: asyncio.Task[None] | None = None
@@ -143,10 +144,12 @@ class _InlineApi:
                                "(address in use?)") from None
 
     def _new_server(self) -> _Server:
+        from api.header_deadline import header_deadline_protocol
         from api.stream import UVICORN_WS_OPTIONS
 
         return _Server(uvicorn.Config(self.app, host=self.host, port=self.port,
                                       log_level="warning", lifespan="off", access_log=False,
+                                      http=header_deadline_protocol(self.header_timeout_s),
                                       **UVICORN_WS_OPTIONS))
 
     async def start(self) -> None:
@@ -332,7 +335,8 @@ def run_daemon(cfg: DaemonConfig, *, state_dir: str | None = None, api_port: int
             from api.app import create_app
 
             # built before the loop starts: no GIL fight then
-            api = _InlineApi(create_app(ctl, token=token), cfg.api.host, port)
+            api = _InlineApi(create_app(ctl, token=token), cfg.api.host, port,
+                             cfg.api.header_timeout_s)
         else:
             api = _SeparateApi(cfg, ctl, token, port, log_level)
         # everything built at start-up (modules, config, the instrument, the inline API) lives
