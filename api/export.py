@@ -20,7 +20,9 @@ the run grows). Points of the other modes are points only.
   the first lines are 999 comments naming the CRS.
 - GeoPackage (GDAL through pyogrio): layers points, contours (LineString Z, `height_m`),
   profiles (LineString Z), features (Point / LineString / Polygon Z); the CRS goes in
-  gpkg_spatial_ref_sys; "local" uses the undefined Cartesian SRS (srs_id -1).
+  gpkg_spatial_ref_sys; "local" uses the undefined Cartesian SRS (srs_id -1). Points carry
+  their precision: `ground_m_per_um` and `sensitivity` (the JSON object of the store), null
+  where unknown; DXF points carry `ground_m_per_um=` in their XDATA.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from typing import Any
 from service.columns import COORD_COLUMNS, POINT_COLUMNS
 from service.crs import ModelCrs
 from service.features import FeatureCodeConfig
-from service.store import StoredFeature, StoredPoint
+from service.store import StoredFeature, StoredPoint, encode_sensitivity
 
 #: Modes whose consecutive points form polylines.
 LINE_MODES: frozenset[str] = frozenset(("contour", "profile"))
@@ -304,8 +306,11 @@ def to_dxf(data: MapData, text_height_m: float = 0.5) -> str:
         spec = data.codes.get(p.code) if p.code else None
         lname = layer(point_layer(p, data.codes), spec.rgb if spec else None)
         e = msp.add_point((p.x_m, p.y_m, p.z_m), dxfattribs={"layer": lname})
-        e.set_xdata("DSPLOTTER", [(1000, f"id={p.id}"), (1000, f"label={p.label}"),
-                                  (1000, f"code={p.code}"), (1000, f"mode={p.mode}")])
+        xd = [(1000, f"id={p.id}"), (1000, f"label={p.label}"), (1000, f"code={p.code}"),
+              (1000, f"mode={p.mode}")]
+        if p.ground_m_per_um is not None:  # the precision (the full sensitivity is in GPKG)
+            xd.append((1000, f"ground_m_per_um={p.ground_m_per_um!r}"))
+        e.set_xdata("DSPLOTTER", xd)
         grow((p.x_m, p.y_m, p.z_m))
         if p.label:
             at = (p.x_m + text_height_m * 0.5, p.y_m, p.z_m)
@@ -417,7 +422,10 @@ def to_gpkg(data: MapData) -> bytes:
             "orientation_id": ("int", [p.orientation_id for p in pts]),
             **{k: ("float", [getattr(p, k) for p in pts])
                for k in COORD_COLUMNS},
-            "seq": ("int", [p.seq for p in pts])}
+            "seq": ("int", [p.seq for p in pts]),
+            # the precision of each point (issue 16): null where unknown (stored before it)
+            "ground_m_per_um": ("float", [p.ground_m_per_um for p in pts]),
+            "sensitivity": ("str", [encode_sensitivity(p.sensitivity) for p in pts])}
         _gpkg_layer(path, "points", "Point Z",
                     [_wkb("point", [(p.x_m, p.y_m, p.z_m)]) for p in pts], cols, data.crs,
                     append=False)

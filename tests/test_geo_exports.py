@@ -31,10 +31,15 @@ needs_ogrinfo = pytest.mark.skipif(OGRINFO is None, reason="Debian gdal-bin (ogr
 E0, N0 = 500123.456, 5000789.012  # a model point in UTM zone 33N (m)
 
 
+SENS = (("xl_mm", 0.0098, -0.0001, 0.0003), ("yl_mm", 0.0001, 0.0099, -0.0021))
+
+
 def _pt(i: int, mode: str, x: float, y: float, z: float, label: str = "", code: str = "",
         oid: int | None = 1) -> StoredPoint:
+    """Point 1 carries a precision (ground_m_per_um, sensitivity); the others none (stored
+    before issue 16)."""
     return StoredPoint(i, 1.8e9 + i, mode, x, y, z, 10.0 + i, 20.0, 30.0, 40.0 - i, oid, label,
-                       code, "rest", 100 + i)
+                       code, "rest", 100 + i, *((0.0123, SENS) if i == 1 else (None, None)))
 
 
 def _v(i: int, x: float, y: float, z: float) -> StoredVertex:
@@ -160,6 +165,14 @@ def test_geopackage_read_by_gdal_utm(tmp_path: Path) -> None:
     assert list(cols["orientation_id"]) == [1] * len(d.points)
     for k in ("xl_mm", "yl_mm", "xr_mm", "yr_mm", "t_s"):
         assert list(cols[k]) == [getattr(p, k) for p in d.points]
+    # the precision: point 1's, null (not 0, not "") for the points without one
+    assert cols["ground_m_per_um"][0] == 0.0123
+    assert json.loads(cols["sensitivity"][0]) == {"xl_mm": [0.0098, -0.0001, 0.0003],
+                                                  "yl_mm": [0.0001, 0.0099, -0.0021]}
+    with sqlite3.connect(path) as c:
+        nulls = c.execute("SELECT COUNT(*) FROM points WHERE ground_m_per_um IS NULL AND "
+                          "sensitivity IS NULL").fetchone()[0]
+    assert nulls == len(d.points) - 1
     meta, _f, geoms, fields = pyogrio.raw.read(path, layer="contours", return_fids=True)
     cols = {n: fields[i] for i, n in enumerate(meta["fields"])}
     assert list(cols["height_m"]) == [120.25] and list(cols["label"]) == ["c120"]
@@ -271,7 +284,10 @@ def test_dxf_layers_labels_codes_and_extents() -> None:
     pts = {tuple(e.dxf.location): e for e in msp.query("POINT")}
     sh = pts[(E0, N0, 101.5)]
     assert sh.dxf.layer == "SPOT_HEIGHTS"
-    assert ("1000", "code=SH") in [(str(c), v) for c, v in sh.get_xdata("DSPLOTTER")]
+    xd = [(str(c), v) for c, v in sh.get_xdata("DSPLOTTER")]
+    assert ("1000", "code=SH") in xd and ("1000", "ground_m_per_um=0.0123") in xd
+    other = pts[(E0 + 40.0, N0 + 40.0, 104.0)]  # no precision stored: no such entry
+    assert not any(v.startswith("ground_m_per_um") for _c, v in other.get_xdata("DSPLOTTER"))
     texts = {t.dxf.text: t for t in msp.query("TEXT")}
     assert set(texts) == {p.label for p in d.points if p.label}
     assert texts["c120"].dxf.layer == "CONTOUR_120.25" or texts["c120"].dxf.layer.startswith(
