@@ -163,6 +163,29 @@ class AxesLimits(BaseModel):
     yr_mm: AxisLimitConfig = Field(default_factory=_default_axis)
 
 
+#: Config keys that were retired, with what replaces them (refused with this message).
+RETIRED_LOOP_KEYS: dict[str, str] = {
+    "comm_fault_cycles": "a device now trips on time, not on failed cycles: set "
+                         "loop.comm_loss_trip_ms (docs/service.md, 'Supervision')",
+    "overrun_limit": "overruns now trip on time, not on a count in a row: set "
+                     "loop.max_period_ms (docs/service.md, 'Supervision')",
+}
+RETIRED_LIMITS_KEYS: dict[str, str] = {
+    "following_error_cycles": "the following error now trips on time, not on cycles in a row: "
+                              "set limits.following_error_ms (docs/service.md, 'Supervision')",
+}
+
+
+def _refuse_retired(section: str, retired: dict[str, str], data: Any) -> Any:
+    """A section's raw data unchanged, or the first retired key it still has refused, naming
+    what replaces it (never silently ignored)."""
+    if isinstance(data, dict):
+        for key, why in retired.items():
+            if key in data:
+                raise _KeyedError(f"{section}.{key}", f"retired: {why}", data[key])
+    return data
+
+
 class LimitsConfig(BaseModel):
     """Safety limits applied to every setpoint, and the following-error bound."""
 
@@ -171,7 +194,12 @@ class LimitsConfig(BaseModel):
     vmax_mm_s: float = Field(default=40.0, gt=0, le=10_000)  # per axis, stage frame
     amax_mm_s2: float = Field(default=400.0, gt=0, le=1_000_000)
     following_error_mm: float = Field(default=1.0, gt=0)  # |actual - commanded| bound, per axis
-    following_error_cycles: int = Field(default=25, ge=1)  # consecutive cycles beyond the bound
+    #: how long (ms, on the cycles' timestamps) |actual - setpoint in effect| must stay beyond
+    #: `following_error_mm` on some axis before it latches a fault; no single gap between two
+    #: samples counts for more than half of it (a stall alone never trips). 200: twice what the
+    #: retired 25 cycles were at the TCP default 250 Hz, below the default comm-loss trip
+    #: (docs/service.md, "Supervision")
+    following_error_ms: float = Field(default=200.0, gt=0, le=60_000)
     axes: AxesLimits = Field(default_factory=AxesLimits)
     # precision bound: the largest ground displacement (m) per 1 um of error in one known stage
     # coordinate a step may have (service/precision.py); None switches the check off. 1 m per um
@@ -179,20 +207,16 @@ class LimitsConfig(BaseModel):
     # degenerate sets near S1 (hundreds of m per um).
     max_ground_m_per_um: float | None = Field(default=1.0, gt=0, le=1e9)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _retired(cls, data: Any) -> Any:
+        return _refuse_retired("limits", RETIRED_LIMITS_KEYS, data)
+
     def axis(self, name: str) -> tuple[float, float, float, float]:
         """(min_mm, max_mm, vmax_mm_s, amax_mm_s2) of axis `name` ("xl_mm", ...)."""
         a: AxisLimitConfig = getattr(self.axes, name)
         return (a.min_mm, a.max_mm, a.vmax_mm_s or self.vmax_mm_s,
                 a.amax_mm_s2 or self.amax_mm_s2)
-
-
-#: Config keys that were retired, with what replaces them (refused with this message).
-RETIRED_LOOP_KEYS: dict[str, str] = {
-    "comm_fault_cycles": "a device now trips on time, not on failed cycles: set "
-                         "loop.comm_loss_trip_ms (docs/service.md, 'Supervision')",
-    "overrun_limit": "overruns now trip on time, not on a count in a row: set "
-                     "loop.max_period_ms (docs/service.md, 'Supervision')",
-}
 
 
 class LoopConfig(BaseModel):
@@ -237,11 +261,7 @@ class LoopConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _retired(cls, data: Any) -> Any:
-        if isinstance(data, dict):
-            for key, why in RETIRED_LOOP_KEYS.items():
-                if key in data:
-                    raise _KeyedError(f"loop.{key}", f"retired: {why}", data[key])
-        return data
+        return _refuse_retired("loop", RETIRED_LOOP_KEYS, data)
 
 
 class RecordingConfig(BaseModel):

@@ -175,6 +175,8 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], None], list[str]]] = [
           _set("state_dir", "rel")),
      ["loop.comm_loss_trip_ms", "loop.max_period_ms", "state_dir"]),
     ("retired-loop-key", _set("loop.overrun_limit", 25), ["loop.overrun_limit"]),
+    ("retired-limits-key", _set("limits.following_error_cycles", 25),
+     ["limits.following_error_cycles"]),
     # everything at once: field errors and cross-field errors in one pass
     ("field-and-cross-field-errors",
      _all(_set("loop.rate_hz", "fast"), _set(f"{L}.bus", "nowhere"),

@@ -100,21 +100,21 @@ def test_a_long_move_at_vmax_under_the_latch_is_no_following_error(tmp_path: Pat
         rig.cycle()
     assert rig.u.st.state == "running"
     rig.counts[0] += 60_000  # 600 m of model: the limiter runs at vmax for ~1.5 s
-    cycles = rig.cfg.limits.following_error_cycles
-    for _ in range(3 * cycles):
+    cycles = round(3 * rig.cfg.limits.following_error_ms / 1000.0 / PERIOD_S)
+    for _ in range(cycles):
         rig.cycle()
     bound = rig.cfg.limits.following_error_mm
     # what the exchange wrote is one vmax step (1.6 mm) ahead of the stage that read it,
-    # beyond the bound for more cycles in a row than the bound's count (the comparison with
-    # the written setpoints tripped on this) ...
+    # beyond the bound for longer than the bound's time (the comparison with the written
+    # setpoints tripped on this) ...
     run = longest = 0
     for g in rig.gaps:
         run = run + 1 if g > bound else 0
         longest = max(longest, run)
-    assert longest > cycles
+    assert (longest - 1) * PERIOD_S * 1000.0 > rig.cfg.limits.following_error_ms
     # ... but the stage follows the setpoints in effect exactly: no following error
     assert rig.u.st.state == "running", rig.u.fault.reason
-    assert rig.u.following.count == 0
+    assert rig.u.following.samples == 0
 
 
 def test_a_stage_that_stops_following_under_the_latch_still_trips(tmp_path: Path) -> None:
@@ -124,22 +124,13 @@ def test_a_stage_that_stops_following_under_the_latch_still_trips(tmp_path: Path
         rig.cycle()
     rig.counts[0] += 60_000
     rig.stuck = True  # the stages stand still while the setpoints travel
-    cycles = rig.cfg.limits.following_error_cycles
+    cycles = round(rig.cfg.limits.following_error_ms / 1000.0 / PERIOD_S)  # 5 at 25 Hz
     n = 0
     while rig.u.st.state != "fault" and n < cycles + 10:
         rig.cycle()
         n += 1
     assert rig.u.st.state == "fault"
     assert "following error" in rig.u.fault.reason
-    # the bound is passed once the latched setpoints are 1 mm away, then 25 cycles on
+    assert "ms (limits.following_error_ms 200)" in rig.u.fault.reason
+    # the bound is passed once the latched setpoints are 1 mm away, then 200 ms on
     assert cycles <= n <= cycles + 4, n
-
-
-def test_the_supervisor_counts_beyond_the_bound_in_a_row(tmp_path: Path) -> None:
-    cfg = make_config(tmp_path)
-    sup = FollowingErrorSupervisor(cfg)
-    ref, actual = (0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.5)
-    for _ in range(cfg.limits.following_error_cycles - 1):
-        assert sup.check(ref, actual) == ""
-    assert "following error 1.500 mm exceeds 1.0 mm for 25 cycles" in sup.check(ref, actual)
-    assert sup.check(ref, ref) == "" and sup.count == 0

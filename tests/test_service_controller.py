@@ -196,6 +196,8 @@ async def test_stage_alarm_and_following_error_fault(
     inst.encoders.wheel_x += 5000
     await _until(lambda: ctl.snapshot().state == "fault", "following error")
     assert "following error" in ctl.snapshot().fault
+    # on time, not cycles: the bound and how long it was exceeded, in ms
+    assert "ms (limits.following_error_ms 200)" in ctl.snapshot().fault
 
 
 async def test_stop_enable_and_mode_rejections(

@@ -254,24 +254,53 @@ def following_reference(r: Readings) -> Quad | None:
             sp[2] + v[2] * age_r, sp[3] + v[3] * age_r)
 
 
+#: float rounding of the cycles' timestamps (s): an excess this close to the bound has reached it
+_FOLLOWING_EPS_S = 1e-9
+
+
 class FollowingErrorSupervisor:
-    """|actual - setpoint in effect| beyond `following_error_mm` on any axis for
-    `following_error_cycles` cycles in a row (the reference: `following_reference`)."""
+    """|actual - setpoint in effect| beyond `limits.following_error_mm` on any axis,
+    continuously for `limits.following_error_ms` (the reference: `following_reference`), on
+    time, not on cycles: the same bound at 250 Hz as on a shared RTU bus at 36 Hz.
+
+    Time is passed in (the cycle's `Readings.t_s`), never read here. An excess runs from its
+    first sample beyond the bound; each later sample beyond it adds the time since the previous
+    one, but no single gap counts for more than half the bound: one stalled period (the period
+    trip's business) never turns one or two bad samples into a trip; a trip needs at least
+    three samples beyond the bound and the bound's time. A sample within the bound, or a cycle
+    that does not compare (`reset`: not running, braking, no exchange collected), ends it."""
 
     def __init__(self, config: DaemonConfig) -> None:
         self.bound_mm = config.limits.following_error_mm
-        self.cycles = config.limits.following_error_cycles
-        self.count = 0
+        self.bound_ms = config.limits.following_error_ms
+        self.bound_s = self.bound_ms / 1000.0
+        self.max_gap_s = 0.5 * self.bound_s  # the most one gap between two samples counts
+        self.samples = 0  # in a row beyond the bound
+        self.beyond_s = 0.0  # the time they count
+        self.last_s = 0.0  # the timestamp of the last of them
 
-    def check(self, sent: Quad, actual: Quad) -> str:
+    def reset(self) -> None:
+        """No excess running (a sample within the bound, or a cycle that did not compare)."""
+        self.samples = 0
+        self.beyond_s = 0.0
+
+    def check(self, sent: Quad, actual: Quad, t_s: float) -> str:
         """Compare the actual positions with the setpoints in effect when the exchange read
-        them (`following_reference`); the reason to latch, or ""."""
+        them (`following_reference`), at the cycle's time `t_s` (monotonic s); the reason to
+        latch, or ""."""
         worst = max(abs(sent[0] - actual[0]), abs(sent[1] - actual[1]),
                     abs(sent[2] - actual[2]), abs(sent[3] - actual[3]))
-        self.count = self.count + 1 if worst > self.bound_mm else 0
-        if self.count >= self.cycles:
+        if worst <= self.bound_mm:
+            self.reset()
+            return ""
+        if self.samples:
+            self.beyond_s += min(max(t_s - self.last_s, 0.0), self.max_gap_s)
+        self.samples += 1
+        self.last_s = t_s
+        if self.beyond_s + _FOLLOWING_EPS_S >= self.bound_s:
             return (f"following error {worst:.3f} mm exceeds {self.bound_mm} mm for "
-                    f"{self.count} cycles")
+                    f"{self.beyond_s * 1000:.0f} ms (limits.following_error_ms "
+                    f"{self.bound_ms:g})")
         return ""
 
 

@@ -178,9 +178,11 @@ class Update:
             # the setpoints in effect then (those, or under the latch the last latched ones),
             # not with the ones about to be solved
             ref = following_reference(r)
-            reason = self.following.check(ref, st.actual) if ref is not None else ""
+            reason = self.following.check(ref, st.actual, r.t_s) if ref is not None else ""
             if reason:
                 self.latch(reason, wall_s)
+        else:  # not compared: an excess is continuous over compared cycles only
+            self.following.reset()
 
     @staticmethod
     def _own_watchdog_alarms(r: Readings) -> list[str]:
