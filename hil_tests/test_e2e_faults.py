@@ -401,4 +401,5 @@ def test_stage_alarm_and_following_error_are_faults(
     _turn(sim, "wheel_x", 20000)
     st = d.wait_status(lambda s: s["state"] == "fault", "following error fault")
     assert "following error" in st["fault"]
+    assert "ms (limits.following_error_ms 200)" in st["fault"], st["fault"]  # time, not cycles
     sim.control.wait_until(lambda _s: _stopped(sim), 30.0, "stages stopped")
