@@ -169,7 +169,7 @@ class CommandHandler:
         st.target = target
         st.state = "running"
         st.enabled = True
-        u.following.count = 0
+        u.following.reset()
         return self._result("enabled")
 
     def stop(self) -> CommandResult:
@@ -189,7 +189,7 @@ class CommandHandler:
         u.fault.clear()
         u.events.append(ClearFault())
         u.alarms.pulse()
-        u.following.count = 0
+        u.following.reset()
         u.periods.consecutive = 0
         u.motion.safety.reset(st.actual)
         return self._result("fault reset; stages disabled (enable to resume)")

@@ -270,6 +270,8 @@ class FollowingErrorSupervisor:
     three samples beyond the bound and the bound's time. A sample within the bound, or a cycle
     that does not compare (`reset`: not running, braking, no exchange collected), ends it."""
 
+    __slots__ = ("beyond_s", "bound_mm", "bound_ms", "bound_s", "last_s", "max_gap_s", "samples")
+
     def __init__(self, config: DaemonConfig) -> None:
         self.bound_mm = config.limits.following_error_mm
         self.bound_ms = config.limits.following_error_ms
