@@ -19,7 +19,9 @@ from service.config import (
     load_config,
     parse_config,
 )
-from service.cycle.supervision import FollowingErrorSupervisor
+from drivers.profiles import STATUS_ALARM
+from service.cycle.supervision import AlarmSupervisor, FollowingErrorSupervisor
+from service.devices import StageSample
 from tests.service_support import make_config
 
 REF = (0.0, 0.0, 0.0, 0.0)
@@ -216,3 +218,27 @@ def test_check_config_says_the_same(tmp_path: Path,
     assert rc == exit_codes.CONFIG, err
     assert "limits.following_error_cycles: retired: " in err and RETIRED_MSG in err
     assert "Traceback" not in err
+
+
+# ---------------------------------------------------------------- the alarm grace (audit)
+
+def _alarmed() -> StageSample:
+    return StageSample(0.0, 0.0, STATUS_ALARM, 0, 4)
+
+
+@pytest.mark.parametrize(("rate_hz", "suppressed"), [(250.0, 25), (1000.0, 100), (30.0, 4),
+                                                     (5.0, 4)])
+def test_the_alarm_grace_after_a_reset_is_time_with_a_minimum_of_readings(
+        rate_hz: float, suppressed: int) -> None:
+    """100 ms after the pulse (25 cycles at 250 Hz, as before; 100 at 1 kHz, no longer 25 ms),
+    and at least 4 readings (the reset sequence's steps and their read-back) on a slow loop."""
+    sup = AlarmSupervisor()
+    left, right = _alarmed(), StageSample(0.0, 0.0, 0, 0, 0)
+    assert "left_stage alarm (code 4" in sup.check(left, right, T0)  # no pulse: at once
+    sup.pulse()
+    n = 0
+    while not (reason := sup.check(left, right, T0 + 1.0 + n / rate_hz)):
+        n += 1
+        assert n < 10_000
+    assert n == suppressed
+    assert "left_stage alarm (code 4" in reason

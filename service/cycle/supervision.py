@@ -14,7 +14,15 @@ from service.cycle.state import DEVICE_NAMES, Quad, Readings
 from service.devices import CONTROL_STOP, StageSample
 from service.store import LatchedFault
 
-_ALARM_GRACE_CYCLES = 25  # after a reset pulse, alarms need this long to clear
+#: after an alarm-reset pulse, alarms are not acted on until both: this long (s; the 25 cycles
+#: it was at the TCP default 250 Hz, in time so a fast loop does not cut the drive's own clearing
+#: time short and a slow one does not ignore an alarm for 0.7 s) ...
+_ALARM_GRACE_S = 0.1
+#: ... and this many checks (stage readings): the reset sequence is written one step per
+#: exchange (a CiA 402 fault reset: 0x00, then 0x80) and its effect read by the next one
+_ALARM_GRACE_CHECKS = 4
+#: float rounding of the cycles' timestamps (s)
+_GRACE_EPS_S = 1e-9
 
 
 class FaultLatch:
@@ -190,17 +198,22 @@ class CommSupervisor:
 
 
 class AlarmSupervisor:
-    """Stage alarms, and the alarm-reset pulse: after a pulse alarms get a grace of
-    `_ALARM_GRACE_CYCLES` cycles to clear."""
+    """Stage alarms, and the alarm-reset pulse: after a pulse alarms get a grace to clear, on
+    time (`_ALARM_GRACE_S` from the first check after the pulse, on the cycles' timestamps,
+    passed in) and at least `_ALARM_GRACE_CHECKS` checks, not a count of cycles alone."""
 
     def __init__(self) -> None:
         self.reset_cycles = 0  # cycles the control word still carries ALARM_RESET
-        self.grace = 0
+        self.in_grace = False
+        self.grace_checks = 0  # checks since the pulse
+        self.grace_since_s: float | None = None  # the first of them
 
     def pulse(self) -> None:
         """Give one alarm-reset pulse."""
         self.reset_cycles = 1
-        self.grace = _ALARM_GRACE_CYCLES
+        self.in_grace = True
+        self.grace_checks = 0
+        self.grace_since_s = None
 
     def control_bits(self, word: int, reset_bit: int) -> int:
         """`word` with the reset bit while a pulse is due (consumes one cycle of it)."""
@@ -209,11 +222,17 @@ class AlarmSupervisor:
             return word | reset_bit
         return word
 
-    def check(self, left: StageSample | None, right: StageSample | None) -> str:
-        """The reason to latch (a stage alarm), or ""; counts the grace down."""
-        if self.grace > 0:
-            self.grace -= 1
-            return ""
+    def check(self, left: StageSample | None, right: StageSample | None, t_s: float) -> str:
+        """The reason to latch (a stage alarm), or ""; `t_s`: the cycle's time (monotonic s),
+        which the grace after a pulse runs on."""
+        if self.in_grace:
+            if self.grace_since_s is None:
+                self.grace_since_s = t_s
+            self.grace_checks += 1
+            if (self.grace_checks <= _ALARM_GRACE_CHECKS
+                    or t_s - self.grace_since_s + _GRACE_EPS_S < _ALARM_GRACE_S):
+                return ""
+            self.in_grace = False
         for name, s in (("left_stage", left), ("right_stage", right)):
             if s is not None and (alarms := s.alarm_views()):
                 # the behaviours' common view (AxisView), not the raw status bits

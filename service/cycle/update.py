@@ -161,7 +161,7 @@ class Update:
             comm.check(r.t_s)  # the longest silence stays up to date
         if st.state != "fault" and (reason := stage_fault(r.left, r.right)):
             self.latch(reason, wall_s)  # found by a stage adapter (e.g. its watchdog read 0)
-        reason = self.alarms.check(r.left, r.right)
+        reason = self.alarms.check(r.left, r.right, r.t_s)
         if reason and st.state != "fault":
             own = self._own_watchdog_alarms(r) if not r.period_trip_armed else []
             if own:  # still starting: the stage's watchdog ran out while the daemon started
