@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from drivers.profiles import STATUS_ALARM
 from service import exit_codes, run_cli
 from service.config import (
     ConfigFileError,
@@ -19,7 +20,6 @@ from service.config import (
     load_config,
     parse_config,
 )
-from drivers.profiles import STATUS_ALARM
 from service.cycle.supervision import AlarmSupervisor, FollowingErrorSupervisor
 from service.devices import StageSample
 from tests.service_support import make_config
@@ -206,7 +206,7 @@ def test_the_retired_key_is_refused_beside_the_new_one(tmp_path: Path) -> None:
     data = tomllib.loads(default_config_path().read_text())
     data["state_dir"] = str(tmp_path)
     data["limits"]["following_error_cycles"] = 25  # never silently ignored
-    with pytest.raises(ConfigFileError, match="limits.following_error_cycles: retired"):
+    with pytest.raises(ConfigFileError, match=r"limits\.following_error_cycles: retired"):
         parse_config(data)
 
 

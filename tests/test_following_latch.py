@@ -12,7 +12,7 @@ import pytest
 
 from drivers.profiles import CONTROL_ENABLE
 from service.cycle.state import Quad, Readings
-from service.cycle.supervision import FF_HOLD_S, FollowingErrorSupervisor, following_reference
+from service.cycle.supervision import FF_HOLD_S, following_reference
 from service.cycle.update import Output, Update
 from service.devices import EncoderSample, StageSample
 from service.orientation_schema import OrientationModel
