@@ -132,6 +132,8 @@ class Cia402StageModel(StageModel):
       holding its last target.
     """
 
+    default_drive = "profile"  # profile position mode: the drive's own profile generator
+
     def __init__(self, name: str, rmap: RegisterMap, spec: StageSpec) -> None:
         self.cia = Cia402Drive()
         self.mode = 0

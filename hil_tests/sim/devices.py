@@ -387,6 +387,10 @@ class StageModel(DeviceModel):
     """
 
     kind = "stage"
+    #: the drive model of an axis whose spec gives none (hil_tests/sim/physics.py): a cyclic
+    #: position loop with feed-forward (the ds-stage's position + velocity setpoints); the
+    #: CiA 402 and IAI models, which move by their own profile generator, say "profile"
+    default_drive = "position-loop"
 
     def __init__(self, name: str, rmap: RegisterMap, spec: StageSpec) -> None:
         super().__init__(name, rmap)
@@ -394,7 +398,9 @@ class StageModel(DeviceModel):
         self.axes: dict[str, Axis] = {}
         for ax in ("x", "y"):
             a = spec.axes.get(ax) or AxisSpec()
-            phys = AxisPhysics(a.v_max_mm_s, a.a_max_mm_s2, a.min_mm, a.max_mm, a.initial_mm)
+            phys = AxisPhysics(a.v_max_mm_s, a.a_max_mm_s2, a.min_mm, a.max_mm, a.initial_mm,
+                               drive=a.drive or self.default_drive, kp_per_s=a.kp_per_s,
+                               kv_hz=a.kv_hz)
             self.axes[ax] = Axis(ax, a, phys, a.initial_mm)
         self.control = CONTROL_ENABLE if spec.enabled else 0
         self.enabled = spec.enabled
@@ -626,6 +632,7 @@ class StageModel(DeviceModel):
                     "in_position": bool(self.status_word(a) & STATUS_IN_POSITION),
                     "moving": a.phys.vel_mm_s != 0.0,
                     "v_max_mm_s": a.phys.v_max_mm_s, "a_max_mm_s2": a.phys.a_max_mm_s2,
+                    "drive": a.phys.drive, "kp_per_s": a.phys.kp_per_s, "kv_hz": a.phys.kv_hz,
                     "min_mm": a.phys.min_mm, "max_mm": a.phys.max_mm}
                 for n, a in self.axes.items()},
         }

@@ -48,6 +48,7 @@ class IaiRoboModel(StageModel):
     """One ROBO Cylinder axis (x); axis y exists for the bench's sake and never moves."""
 
     kind = "stage"
+    default_drive = "profile"  # direct-data moves: the controller's own profile
     #: function codes of the controller: 03, 05, 06, 10h (manual 5.3-5.6): no FC23
     FC23 = False
 

@@ -1,11 +1,31 @@
 """Stage axis dynamics: a point mass driven toward its target under velocity and acceleration
-limits.
+limits, by one of two drive models (``AxisPhysics.drive``).
 
-Fixed-step, time passed in: ``AxisPhysics.step(target_mm, dt_s)`` advances one step. The profile is
-trapezoidal (accelerate at ``a_max``, cruise at ``v_max``, brake at ``a_max`` so as to stop at the
-target); every step changes the velocity by at most ``a_max * dt_s`` and never exceeds ``v_max``.
-Travel limits: the axis never moves past ``[min_mm, max_mm]``; a target beyond a limit is clamped
-to it.
+Fixed-step, time passed in: ``AxisPhysics.step(target_mm, dt_s, v_ff_mm_s)`` advances one step.
+
+- ``"profile"``: a drive with its own profile generator (CiA 402 profile position mode, IAI
+  direct-data moves): a time-optimal trapezoidal move onto each standing target (accelerate at
+  ``a_max``, cruise at ``v_max``, brake at ``a_max`` so as to stop at the target), planned in the
+  frame of a target moving at ``v_ff``. Its lag behind a target stepped on at a constant rate grows
+  with the square of the speed (it brakes for each standing target: ~v²/2a).
+- ``"position-loop"``: a cyclic-synchronous-position drive (CiA 402 CSP style): the reference is
+  the target (the host's setpoint moved on by its feed-forward), a position loop of gain ``kp_per_s``
+  with velocity feed-forward, ``v_cmd = v_ff + sqrt_controller(e)``, a velocity loop of bandwidth
+  ``kv_hz`` (first order: the closed-loop response of a PI speed loop whose gain in Hz is its
+  bandwidth, the integral term left out: the model has no load torque to reject), the torque
+  limit as the acceleration bound ``a_max`` and ``v_max``. The position loop's output is
+  ArduPilot's ``sqrt_controller`` (libraries/AP_Math/control.cpp): linear, ``Kp·e``, for
+  ``|e| <= a_max/Kp²``, beyond it the braking curve ``sqrt(2·a_max·(|e| - a_max/(2·Kp²)))`` (the
+  speed from which the drive can still stop at the reference at ``a_max``: no overshoot after a
+  large jump, where a plain P loop under the torque limit overshoots), and at most ``|e|/dt``.
+  So: a reference at constant velocity with its feed-forward is tracked with zero steady lag;
+  without feed-forward the steady lag is ``v/Kp`` while ``v <= a_max/Kp``; a small step
+  (``|e| <= a_max/(Kp·2π·kv_hz)``, neither limit reached) is answered linearly.
+  At rest it settles exactly on the target (``SNAP_MM``: the drive's in-position resolution).
+
+Both: every step changes the velocity by at most ``a_max * dt_s`` and never exceeds ``v_max``;
+``target_mm`` None brakes to a stop at ``a_max``. Travel limits: the axis never moves past
+``[min_mm, max_mm]``; a target beyond a limit is clamped to it.
 Units: mm, mm/s, mm/s², seconds; the frame is the stage's own axis.
 """
 
@@ -17,6 +37,27 @@ from dataclasses import dataclass
 #: The axis settles on its target (position := target, velocity := 0) when it can stop within one
 #: step: |v| <= a_max*dt and the distance is at most a_max*dt²/2 (0.25 µm at 500 mm/s², 1 kHz).
 SETTLE_MM = 1e-9
+#: The position loop settles on its reference (position := reference, velocity := its
+#: feed-forward) once the error is at most this (mm, 10 nm: a tenth of a ds-stage count) and the
+#: relative velocity would not carry it further than that within the step.
+SNAP_MM = 1e-5
+DRIVES = ("profile", "position-loop")
+
+
+def sqrt_controller(error: float, p: float, second_ord_lim: float, dt_s: float) -> float:
+    """ArduPilot's ``sqrt_controller`` (libraries/AP_Math/control.cpp), the P controller with a
+    piecewise sqrt section that bounds the second derivative: the correction rate for
+    ``error`` with gain ``p`` (1/s) and acceleration limit ``second_ord_lim``, at most
+    ``|error|/dt_s`` (no overshoot of the error within the last step)."""
+    linear_dist = second_ord_lim / (p * p)
+    if error > linear_dist:
+        rate = math.sqrt(2.0 * second_ord_lim * (error - 0.5 * linear_dist))
+    elif error < -linear_dist:
+        rate = -math.sqrt(2.0 * second_ord_lim * (-error - 0.5 * linear_dist))
+    else:
+        rate = error * p
+    lim = abs(error) / dt_s
+    return min(max(rate, -lim), lim)
 
 
 @dataclass(slots=True)
@@ -29,6 +70,11 @@ class AxisPhysics:
     max_mm: float = 125.0
     pos_mm: float = 0.0
     vel_mm_s: float = 0.0
+    #: the drive model (`DRIVES`): "profile" (time-optimal per target) or "position-loop"
+    drive: str = "profile"
+    #: position-loop gain (1/s) and velocity-loop bandwidth (Hz) of "position-loop"
+    kp_per_s: float = 40.0
+    kv_hz: float = 40.0
 
     def braking_distance_mm(self) -> float:
         """Distance needed to stop from the current velocity at ``a_max``."""
@@ -39,7 +85,11 @@ class AxisPhysics:
 
         ``v_ff_mm_s``: the target's own velocity (a position loop with velocity feed-forward:
         the target moves on at that speed, the profile is planned in the target's frame, so a
-        target moving at a constant speed is tracked without lag). 0 = a fixed target."""
+        target moving at a constant speed is tracked without lag). 0 = a fixed target. The
+        drive model: ``drive`` (the module docstring)."""
+        if self.drive == "position-loop" and target_mm is not None:
+            self._step_loop(target_mm, dt_s, v_ff_mm_s)
+            return
         a, dv_max = self.a_max_mm_s2, self.a_max_mm_s2 * dt_s
         v = self.vel_mm_s
         if target_mm is None:
@@ -69,12 +119,35 @@ class AxisPhysics:
         v_new = v + dv
         if abs(v_new) > self.v_max_mm_s:
             v_new = math.copysign(self.v_max_mm_s, v_new)
+        self._advance(v, v_new, dt_s)
+
+    def _advance(self, v: float, v_new: float, dt_s: float) -> None:
+        """Move on with the velocity going from ``v`` to ``v_new`` over the step (trapezoidal),
+        stopped at a travel limit."""
         pos = self.pos_mm + 0.5 * (v + v_new) * dt_s
         if pos >= self.max_mm and v_new > 0.0:
             pos, v_new = self.max_mm, 0.0
         elif pos <= self.min_mm and v_new < 0.0:
             pos, v_new = self.min_mm, 0.0
         self.pos_mm, self.vel_mm_s = pos, v_new
+
+    def _step_loop(self, target_mm: float, dt_s: float, v_ff_mm_s: float) -> None:
+        """One step of the "position-loop" drive (module docstring)."""
+        a, vmax = self.a_max_mm_s2, self.v_max_mm_s
+        ref = min(max(target_mm, self.min_mm), self.max_mm)
+        if ref != target_mm:
+            v_ff_mm_s = 0.0  # a reference clamped at a travel limit stands still there
+        vf = min(max(v_ff_mm_s, -vmax), vmax)
+        v = self.vel_mm_s
+        e = ref - vf * dt_s - self.pos_mm  # the error at the step's start
+        v_cmd = min(max(vf + sqrt_controller(e, self.kp_per_s, a, dt_s), -vmax), vmax)
+        # the velocity loop (first order, bandwidth kv_hz) under the torque limit
+        gain = 1.0 - math.exp(-2.0 * math.pi * self.kv_hz * dt_s)
+        dv = min(max((v_cmd - v) * gain, -a * dt_s), a * dt_s)
+        v_new = min(max(v + dv, -vmax), vmax)
+        self._advance(v, v_new, dt_s)
+        if abs(ref - self.pos_mm) <= SNAP_MM and abs(self.vel_mm_s - vf) * dt_s <= SNAP_MM:
+            self.pos_mm, self.vel_mm_s = ref, vf
 
     @property
     def at_max(self) -> bool:

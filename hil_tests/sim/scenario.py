@@ -183,12 +183,27 @@ class EncoderSpec(_DeviceCommon):
     foot_switch_input: int | None = Field(default=None, ge=0, le=0xFFFF)
 
 
+#: The position-loop drive's gains when a scenario gives none: the factory defaults of common
+#: servo drives (docs/simulator.md, "Stage drive models", cites the manuals).
+DEFAULT_KP_PER_S = 40.0
+DEFAULT_KV_HZ = 40.0
+
+
 class AxisSpec(BaseModel):
-    """One stage axis: dynamics, travel limits, in-position tolerance, initial position (mm)."""
+    """One stage axis: dynamics, travel limits, in-position tolerance, initial position (mm).
+
+    ``drive``: the drive model (hil_tests/sim/physics.py): "position-loop" (a cyclic position
+    loop with velocity feed-forward, gains ``kp_per_s`` and ``kv_hz``) or "profile" (a
+    time-optimal move onto each setpoint); None: the device model's own (position-loop for
+    the ds-stage / ds-axis model, profile for the CiA 402 and IAI models, which only take
+    "profile")."""
 
     model_config = _STRICT
     v_max_mm_s: float = Field(default=50.0, gt=0)
     a_max_mm_s2: float = Field(default=500.0, gt=0)
+    drive: Literal["profile", "position-loop"] | None = None
+    kp_per_s: float = Field(default=DEFAULT_KP_PER_S, gt=0, le=10000)
+    kv_hz: float = Field(default=DEFAULT_KV_HZ, gt=0, le=10000)
     min_mm: float = -125.0
     max_mm: float = 125.0
     in_position_mm: float = Field(default=0.001, ge=0)
@@ -348,6 +363,11 @@ class Scenario(BaseModel):
                     raise ValueError(f"{where}.orientation: {e}") from None
 
 
+#: Stage profile behaviours whose simulator model is a profile drive (CiA 402 profile position,
+#: IAI direct-data moves): a scenario may not give their axes another drive.
+PROFILE_DRIVE_ONLY = ("cia402", "direct-data")
+
+
 def device_id_of(name: str, dev: EncoderSpec | StageSpec) -> int | None:
     """The device id of ``name`` (given, or the default for encoders/left/right)."""
     return dev.device_id if dev.device_id is not None else DEFAULT_DEVICE_IDS.get(name)
@@ -375,6 +395,12 @@ def _check_device(name: str, dev: EncoderSpec | StageSpec) -> None:
         rmap = register_map_of(name, dev)
     except ConfigError as e:
         raise ValueError(f"devices.{name}: {e}") from None
+    if isinstance(dev, StageSpec) and get_profile(dev.profile).behaviour in PROFILE_DRIVE_ONLY:
+        for ax, a in dev.axes.items():
+            if a.drive not in (None, "profile"):
+                raise ValueError(f"devices.{name}.axes.{ax}.drive: {a.drive!r}: the simulator's "
+                                 f"{dev.profile!r} model moves by its own profile generator "
+                                 f"(drive 'profile' only)")
     if isinstance(dev, StageSpec) and get_profile(dev.profile).behaviour == "direct-data":
         # a direct-data model needs the device's own units (hil_tests/sim/iai.py)
         from drivers.directdata import DirectDataBehaviour
