@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 
@@ -100,11 +101,14 @@ def test_travel_limit_refuses_to_move_past_and_flags() -> None:
     assert _read(w, "actual_x") == pytest.approx(5.0)
 
 
-def test_stage_follows_setpoint_through_registers_with_configured_limits() -> None:
-    w = _world(axes={"x": {"v_max_mm_s": 20.0, "a_max_mm_s2": 100.0}})
+@pytest.mark.parametrize("drive", ["profile", "position-loop"])
+def test_stage_follows_setpoint_through_registers_with_configured_limits(drive: str) -> None:
+    w = _world(axes={"x": {"v_max_mm_s": 20.0, "a_max_mm_s2": 100.0, "drive": drive}})
     _write(w, "setpoint_x", 10.0)
     _write(w, "control", CONTROL_ENABLE)
-    trace = _trace(w, 1.5)
+    # the profile is at rest after 1.2 s; the linear loop overshoots this jump by ~1.5 mm
+    # (20²/200 - 20/40) under its torque limit and is back at rest after ~1.55 s
+    trace = _trace(w, 2.0)
     vels = [v for _, _, v in trace]
     assert max(vels) == pytest.approx(20.0)
     accs = [abs(b - a) / w.dt_s for a, b in zip([0.0, *vels], vels, strict=False)]
@@ -265,3 +269,171 @@ def test_feed_forward_is_taken_over_with_the_setpoint_and_runs_out() -> None:
     _write(w, "setpoint_x", 0.0)  # a zero feed-forward: a plain position setpoint again
     _trace(w, 1.0)
     assert w.devices["left"].axes["x"].phys.pos_mm == 0.0
+
+
+# ------------------------------------------------------------------ the position-loop drive
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from hil_tests.sim.physics import SNAP_MM  # noqa: E402
+
+_DT = 1e-3
+#: (Kp 1/s, velocity loop Hz): a damped cascade, the velocity loop at least 4 x as fast as the
+#: position loop (the scenario's rule; the manuals' factory and reference values are 1:1 in
+#: 1/s and Hz, i.e. 2π x)
+_GAINS = st.tuples(st.floats(10.0, 200.0), st.floats(1.0, 4.0)).map(
+    lambda g: (g[0], g[0] * g[1] * 4.0 / (2.0 * math.pi)))
+_BRAKING = st.sampled_from([0.0, 500.0])
+
+
+def _loop(kp: float = 40.0, kv: float = 40.0, braking: float = 0.0, **kw: float) -> AxisPhysics:
+    return AxisPhysics(drive="position-loop", kp_per_s=kp, kv_hz=kv, braking_mm_s2=braking,
+                       **kw)
+
+
+@settings(max_examples=60, deadline=None, database=None)
+@given(v=st.floats(-40.0, 40.0), gains=_GAINS, braking=_BRAKING)
+def test_position_loop_tracks_a_constant_velocity_reference_with_feed_forward_without_lag(
+        v: float, gains: tuple[float, float], braking: float) -> None:
+    """The reference moves at v and the drive gets v as its feed-forward: after the start
+    transient the axis is on the reference (the steady lag is zero), on either large-error
+    shaping."""
+    ax = _loop(*gains, braking=braking)
+    for i in range(1, 3001):
+        ax.step(v * i * _DT, _DT, v)
+    assert abs(v * 3000 * _DT - ax.pos_mm) <= 1e-9
+    assert ax.vel_mm_s == pytest.approx(v, abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None, database=None)
+@given(v=st.floats(-40.0, 40.0), gains=_GAINS)
+def test_position_loop_without_feed_forward_lags_v_over_kp(
+        v: float, gains: tuple[float, float]) -> None:
+    """The same reference without feed-forward: the linear loop's steady lag is v/Kp (less the
+    one physics step by which the loop's sample of the target leads its position)."""
+    kp, kv = gains
+    ax = _loop(kp, kv)
+    for i in range(1, 3001):  # 3 s: within the travel at 40 mm/s
+        ax.step(v * i * _DT, _DT)
+    lag = v * 3000 * _DT - ax.pos_mm
+    assert lag == pytest.approx(v / kp - v * _DT, abs=1e-6)
+    if abs(v) > 1.0:  # and it is a lag, not zero: this is not the feed-forward case
+        assert abs(lag) >= 0.9 * abs(v) / kp - abs(v) * _DT
+
+
+@settings(max_examples=40, deadline=None, database=None)
+@given(step=st.floats(0.0005, 0.02), k=st.floats(1.5, 4.0), gains=_GAINS)
+def test_position_loop_small_step_response_is_linear(
+        step: float, k: float, gains: tuple[float, float]) -> None:
+    """Below both limits (a step of at most a_max/(Kp·2π·kv) answered by neither the torque
+    nor the speed limit) scaling the step scales the whole response, step by step, until the
+    smaller one settles on its target."""
+    kp, kv = gains
+    step = min(step, 500.0 / (kp * 2 * math.pi * kv) / k)
+    a, b = _loop(kp, kv), _loop(kp, kv)
+    checked = 0
+    for _ in range(2000):
+        a.step(step, _DT)
+        b.step(k * step, _DT)
+        if a.pos_mm == step:  # snapped at rest
+            break
+        assert b.pos_mm == pytest.approx(k * a.pos_mm, rel=1e-9, abs=1e-15)
+        assert b.vel_mm_s == pytest.approx(k * a.vel_mm_s, rel=1e-9, abs=1e-12)
+        checked += 1
+    assert checked >= 5
+
+
+@settings(max_examples=60, deadline=None, database=None)
+@given(targets=st.lists(st.tuples(st.floats(-120.0, 120.0), st.floats(-60.0, 60.0)),
+                        min_size=1, max_size=6),
+       gains=_GAINS, braking=_BRAKING, v_max=st.floats(5.0, 80.0), a_max=st.floats(50.0, 3000.0))
+def test_position_loop_never_exceeds_its_velocity_and_acceleration_limits(
+        targets: list[tuple[float, float]], gains: tuple[float, float], braking: float,
+        v_max: float, a_max: float) -> None:
+    """Jumps of the target anywhere in the travel, with any feed-forward (beyond v_max too):
+    |v| <= v_max and |Δv| <= a_max·dt in every step."""
+    ax = _loop(*gains, braking=braking, v_max_mm_s=v_max, a_max_mm_s2=a_max)
+    v_prev = 0.0
+    for target, vff in targets:
+        for i in range(300):
+            ax.step(target + vff * i * _DT, _DT, vff)
+            assert abs(ax.vel_mm_s) <= v_max * (1 + 1e-12)
+            assert abs(ax.vel_mm_s - v_prev) <= a_max * _DT * (1 + 1e-9) + 1e-12
+            assert ax.min_mm <= ax.pos_mm <= ax.max_mm
+            v_prev = ax.vel_mm_s
+
+
+@pytest.mark.parametrize("braking", [0.0, 500.0])
+@pytest.mark.parametrize("target_mm", [40.0, 0.37, -12.5, 0.0004])
+def test_position_loop_settles_exactly_on_the_target(target_mm: float, braking: float) -> None:
+    """At rest the axis is on its target, not near it: position = target, velocity 0 (the
+    "moving" status ends)."""
+    ax = _loop(braking=braking)
+    for _ in range(5000):
+        ax.step(target_mm, _DT)
+    assert ax.pos_mm == target_mm and ax.vel_mm_s == 0.0
+    ax.step(target_mm, _DT)  # and stays there
+    assert ax.pos_mm == target_mm and ax.vel_mm_s == 0.0
+    assert SNAP_MM <= 1e-4  # far inside the 1 µm of the e2e tests' rest check
+
+
+def test_position_loop_large_jump_overshoots_unless_shaped() -> None:
+    """A 60 mm jump (no host trajectory): the drive's plain linear loop under its torque limit
+    overshoots by about v²/2a - v/Kp (the braking distance at v_max beyond the point where
+    Kp·e falls below v); ArduPilot's sqrt_controller shaping brakes along the curve instead
+    and overshoots by far less (what is left is the velocity loop's lag)."""
+    def overshoot(braking: float) -> float:
+        ax = _loop(braking=braking)
+        peak = 0.0
+        for _ in range(5000):
+            ax.step(60.0, _DT)
+            peak = max(peak, ax.pos_mm)
+        assert ax.pos_mm == 60.0 and ax.vel_mm_s == 0.0
+        return peak - 60.0
+
+    linear = overshoot(0.0)
+    assert linear == pytest.approx(50.0 ** 2 / (2 * 500.0) - 50.0 / 40.0, rel=0.2)
+    assert overshoot(500.0) < 0.05 * linear
+
+
+def test_position_loop_stops_at_the_travel_limit() -> None:
+    w = _world(axes={"x": {"max_mm": 5.0, "min_mm": -5.0, "drive": "position-loop"}},
+               enabled=True)
+    _write(w, "setpoint_x", 20.0)
+    trace = _trace(w, 1.0)
+    assert max(p for _, p, _ in trace) <= 5.0
+    st_ = w.devices["left"]
+    assert isinstance(st_, StageModel)
+    assert st_.axes["x"].phys.pos_mm == 5.0 and st_.axes["x"].phys.vel_mm_s == 0.0
+    assert int(_read(w, "status_x")) & STATUS_LIMIT_POS
+
+
+def test_drive_model_defaults_and_scenario_keys() -> None:
+    """The ds-stage model's axes are position-loop drives unless the scenario says otherwise;
+    the gains come from the scenario; the CiA 402 and IAI models keep their profile drive and
+    a scenario cannot give them another."""
+    from pathlib import Path
+
+    from hil_tests.sim.scenario import ScenarioError, load_scenario
+
+    w = _world(axes={"y": {"drive": "profile"}, "x": {"kp_per_s": 70.0, "kv_hz": 70.0}})
+    st_ = w.devices["left"]
+    assert isinstance(st_, StageModel)
+    x, y = st_.axes["x"].phys, st_.axes["y"].phys
+    assert (x.drive, x.kp_per_s, x.kv_hz, x.braking_mm_s2) == ("position-loop", 70.0, 70.0, 0.0)
+    assert y.drive == "profile"
+    assert st_.state()["axes"]["x"]["drive"] == "position-loop"
+    scen = Path(__file__).parent / "scenarios"
+    for name in ("cia402_drives.toml", "iai_drives.toml"):
+        world = World(load_scenario(scen / name), clock=lambda: 0.0)
+        drives = {a.phys.drive for d in world.devices.values() if isinstance(d, StageModel)
+                  for a in d.axes.values()}
+        assert drives == {"profile"}, name
+    import tomllib
+
+    data = tomllib.loads((scen / "cia402_drives.toml").read_text())
+    dev = next(k for k, v in data["devices"].items() if v.get("kind") == "stage")
+    data["devices"][dev].setdefault("axes", {})["x"] = {"drive": "position-loop"}
+    with pytest.raises(ScenarioError, match=r"axes\.x\.drive.*profile"):
+        parse_scenario(data, base_dir=scen)

@@ -400,7 +400,7 @@ class StageModel(DeviceModel):
             a = spec.axes.get(ax) or AxisSpec()
             phys = AxisPhysics(a.v_max_mm_s, a.a_max_mm_s2, a.min_mm, a.max_mm, a.initial_mm,
                                drive=a.drive or self.default_drive, kp_per_s=a.kp_per_s,
-                               kv_hz=a.kv_hz)
+                               kv_hz=a.kv_hz, braking_mm_s2=a.braking_mm_s2)
             self.axes[ax] = Axis(ax, a, phys, a.initial_mm)
         self.control = CONTROL_ENABLE if spec.enabled else 0
         self.enabled = spec.enabled
@@ -633,6 +633,7 @@ class StageModel(DeviceModel):
                     "moving": a.phys.vel_mm_s != 0.0,
                     "v_max_mm_s": a.phys.v_max_mm_s, "a_max_mm_s2": a.phys.a_max_mm_s2,
                     "drive": a.phys.drive, "kp_per_s": a.phys.kp_per_s, "kv_hz": a.phys.kv_hz,
+                    "braking_mm_s2": a.phys.braking_mm_s2,
                     "min_mm": a.phys.min_mm, "max_mm": a.phys.max_mm}
                 for n, a in self.axes.items()},
         }

@@ -8,20 +8,23 @@ Fixed-step, time passed in: ``AxisPhysics.step(target_mm, dt_s, v_ff_mm_s)`` adv
   ``a_max``, cruise at ``v_max``, brake at ``a_max`` so as to stop at the target), planned in the
   frame of a target moving at ``v_ff``. Its lag behind a target stepped on at a constant rate grows
   with the square of the speed (it brakes for each standing target: ~v²/2a).
-- ``"position-loop"``: a cyclic-synchronous-position drive (CiA 402 CSP style): the reference is
-  the target (the host's setpoint moved on by its feed-forward), a position loop of gain ``kp_per_s``
-  with velocity feed-forward, ``v_cmd = v_ff + sqrt_controller(e)``, a velocity loop of bandwidth
-  ``kv_hz`` (first order: the closed-loop response of a PI speed loop whose gain in Hz is its
-  bandwidth, the integral term left out: the model has no load torque to reject), the torque
-  limit as the acceleration bound ``a_max`` and ``v_max``. The position loop's output is
-  ArduPilot's ``sqrt_controller`` (libraries/AP_Math/control.cpp): linear, ``Kp·e``, for
-  ``|e| <= a_max/Kp²``, beyond it the braking curve ``sqrt(2·a_max·(|e| - a_max/(2·Kp²)))`` (the
-  speed from which the drive can still stop at the reference at ``a_max``: no overshoot after a
-  large jump, where a plain P loop under the torque limit overshoots), and at most ``|e|/dt``.
-  So: a reference at constant velocity with its feed-forward is tracked with zero steady lag;
-  without feed-forward the steady lag is ``v/Kp`` while ``v <= a_max/Kp``; a small step
-  (``|e| <= a_max/(Kp·2π·kv_hz)``, neither limit reached) is answered linearly.
-  At rest it settles exactly on the target (``SNAP_MM``: the drive's in-position resolution).
+- ``"position-loop"``: a cyclic-synchronous-position drive (CiA 402 CSP style, the cascade of a
+  servo drive's manual: position loop -> speed loop -> torque): the reference is the target
+  (the host's setpoint moved on by its feed-forward, devices.Axis.target_mm), the position loop
+  of gain ``kp_per_s`` with velocity feed-forward, ``v_cmd = v_ff + Kp·e`` (``e`` the error at
+  the step's start), a velocity loop of bandwidth ``kv_hz`` (first order: the closed-loop
+  response of a PI speed loop whose gain in Hz is its bandwidth; the integral term is left out,
+  the model has no load torque to reject), the torque limit as the acceleration bound ``a_max``,
+  and ``v_max``. Large errors: a drive's own position loop is linear, and under the torque limit
+  it overshoots when the reference stops faster than ``a_max`` allows (the host's trajectory is
+  meant to prevent that); ``braking_mm_s2`` > 0 instead shapes the loop's output with ArduPilot's
+  ``sqrt_controller`` (libraries/AP_Math/control.cpp, ``second_ord_lim`` = ``braking_mm_s2``):
+  linear for ``|e| <= b/Kp²``, the braking curve ``sqrt(2·b·(|e| - b/(2·Kp²)))`` beyond, at most
+  ``|e|/dt`` (with 0, ArduPilot's own convention: the plain ``Kp·e``).
+  So (linear loop): a reference at constant velocity with its feed-forward is tracked with zero
+  steady lag; without feed-forward the steady lag is ``v/Kp - v·dt`` (the loop samples the
+  target at the step's end); a small step (``|e| <= a_max/(Kp·2π·kv_hz)``: no limit reached)
+  is answered linearly. At rest it settles exactly on the target (``SNAP_MM``).
 
 Both: every step changes the velocity by at most ``a_max * dt_s`` and never exceeds ``v_max``;
 ``target_mm`` None brakes to a stop at ``a_max``. Travel limits: the axis never moves past
@@ -47,8 +50,10 @@ DRIVES = ("profile", "position-loop")
 def sqrt_controller(error: float, p: float, second_ord_lim: float, dt_s: float) -> float:
     """ArduPilot's ``sqrt_controller`` (libraries/AP_Math/control.cpp), the P controller with a
     piecewise sqrt section that bounds the second derivative: the correction rate for
-    ``error`` with gain ``p`` (1/s) and acceleration limit ``second_ord_lim``, at most
-    ``|error|/dt_s`` (no overshoot of the error within the last step)."""
+    ``error`` with gain ``p`` (1/s) and acceleration limit ``second_ord_lim`` (<= 0: the plain
+    ``error * p``), at most ``|error|/dt_s`` (no overshoot of the error within the last step)."""
+    if second_ord_lim <= 0.0:
+        return error * p
     linear_dist = second_ord_lim / (p * p)
     if error > linear_dist:
         rate = math.sqrt(2.0 * second_ord_lim * (error - 0.5 * linear_dist))
@@ -75,6 +80,9 @@ class AxisPhysics:
     #: position-loop gain (1/s) and velocity-loop bandwidth (Hz) of "position-loop"
     kp_per_s: float = 40.0
     kv_hz: float = 40.0
+    #: > 0: the position loop's output shaped by ``sqrt_controller`` with this acceleration
+    #: (mm/s²); 0: the drive's plain linear loop
+    braking_mm_s2: float = 0.0
 
     def braking_distance_mm(self) -> float:
         """Distance needed to stop from the current velocity at ``a_max``."""
@@ -140,7 +148,8 @@ class AxisPhysics:
         vf = min(max(v_ff_mm_s, -vmax), vmax)
         v = self.vel_mm_s
         e = ref - vf * dt_s - self.pos_mm  # the error at the step's start
-        v_cmd = min(max(vf + sqrt_controller(e, self.kp_per_s, a, dt_s), -vmax), vmax)
+        v_fb = sqrt_controller(e, self.kp_per_s, self.braking_mm_s2, dt_s)
+        v_cmd = min(max(vf + v_fb, -vmax), vmax)
         # the velocity loop (first order, bandwidth kv_hz) under the torque limit
         gain = 1.0 - math.exp(-2.0 * math.pi * self.kv_hz * dt_s)
         dv = min(max((v_cmd - v) * gain, -a * dt_s), a * dt_s)

@@ -194,7 +194,8 @@ class AxisSpec(BaseModel):
 
     ``drive``: the drive model (hil_tests/sim/physics.py): "position-loop" (a cyclic position
     loop with velocity feed-forward, gains ``kp_per_s`` and ``kv_hz``) or "profile" (a
-    time-optimal move onto each setpoint); None: the device model's own (position-loop for
+    time-optimal move onto each setpoint), ``braking_mm_s2`` its large-error shaping; None: the
+    device model's own (position-loop for
     the ds-stage / ds-axis model, profile for the CiA 402 and IAI models, which only take
     "profile")."""
 
@@ -204,6 +205,9 @@ class AxisSpec(BaseModel):
     drive: Literal["profile", "position-loop"] | None = None
     kp_per_s: float = Field(default=DEFAULT_KP_PER_S, gt=0, le=10000)
     kv_hz: float = Field(default=DEFAULT_KV_HZ, gt=0, le=10000)
+    #: > 0: the position loop's output shaped by ArduPilot's sqrt_controller with this braking
+    #: acceleration (mm/s²), no overshoot after a large jump; 0: the drive's plain linear loop
+    braking_mm_s2: float = Field(default=0.0, ge=0)
     min_mm: float = -125.0
     max_mm: float = 125.0
     in_position_mm: float = Field(default=0.001, ge=0)
@@ -213,6 +217,10 @@ class AxisSpec(BaseModel):
     def _limits(self) -> AxisSpec:
         if not self.min_mm < self.max_mm:
             raise ValueError(f"min_mm {self.min_mm!r} must be below max_mm {self.max_mm!r}")
+        if self.kp_per_s > 2.0 * math.pi * self.kv_hz / 4.0:
+            raise ValueError(f"kp_per_s {self.kp_per_s!r} is more than a quarter of the velocity "
+                             f"loop's 2π·kv_hz ({2.0 * math.pi * self.kv_hz:.4g}/s): the "
+                             f"position loop must be the slower loop of the cascade")
         if not self.min_mm <= self.initial_mm <= self.max_mm:
             raise ValueError(f"initial_mm {self.initial_mm!r} is outside [{self.min_mm!r}, "
                              f"{self.max_mm!r}]")
