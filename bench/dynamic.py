@@ -31,18 +31,20 @@ forward on the shared bus, time alignment alone elsewhere).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from bench._common import HOLD, daemon_on, machine, pct, simulator
-from hil_tests.conftest import SimProcess
+from bench._common import HOLD, bench_scenario, daemon_on, machine, pct
+from hil_tests.conftest import SimProcess, start_sim
+from hil_tests.sim.scenario import DEFAULT_KP_PER_S, DEFAULT_KV_HZ
 from service.demo import DEMO_ORIENTATION
 
 LAYOUTS = ("rtu-shared", "rtu-three", "tcp")
@@ -63,6 +65,63 @@ STEP_MM = 60.0
 #: The terrain under the contour operator: a slope and a sine (model metres).
 TERRAIN = {"slope_x": 0.02, "sines": [{"amplitude_m": 3.0, "wavelength_m": 150.0,
                                        "azimuth_deg": 30.0}]}
+
+
+#: The simulator's stage drive model (the axis spec keys of hil_tests/sim/scenario.py, the
+#: models of hil_tests/sim/physics.py; `--drive`, `--kp`, `--kv-hz`): by default the
+#: simulator's own default, the position loop with factory-default gains.
+DEFAULT_DRIVE: dict[str, Any] = {"drive": "position-loop", "kp_per_s": DEFAULT_KP_PER_S,
+                                 "kv_hz": DEFAULT_KV_HZ, "braking_mm_s2": 0.0}
+PROFILE_DRIVE: dict[str, Any] = {"drive": "profile"}
+
+
+def drive_spec(kind: str = "position-loop", kp_per_s: float = DEFAULT_KP_PER_S,
+               kv_hz: float = DEFAULT_KV_HZ, braking_mm_s2: float = 0.0) -> dict[str, Any]:
+    """The axis spec keys of a drive model (`kind`: "profile" or "position-loop")."""
+    if kind == "profile":
+        return dict(PROFILE_DRIVE)
+    return {"drive": "position-loop", "kp_per_s": kp_per_s, "kv_hz": kv_hz,
+            "braking_mm_s2": braking_mm_s2}
+
+
+def drive_label(drive: dict[str, Any]) -> str:
+    """The drive model in words (the tables' headings)."""
+    if drive.get("drive") == "profile":
+        return "profile drive (time-optimal tracker of each setpoint)"
+    b = drive.get("braking_mm_s2", 0.0)
+    return (f"position-loop drive (Kp {drive['kp_per_s']:g}/s, velocity loop "
+            f"{drive['kv_hz']:g} Hz, feed-forward, "
+            + (f"sqrt_controller braking {b:g} mm/s²)" if b else "linear loop)"))
+
+
+def drive_opts(drive: dict[str, Any]) -> str:
+    """The command-line options that select `drive`."""
+    if drive.get("drive") == "profile":
+        return " --drive profile"
+    b = drive.get("braking_mm_s2", 0.0)
+    return (f" --drive position-loop --kp {drive['kp_per_s']:g} --kv-hz {drive['kv_hz']:g}"
+            + (f" --braking {b:g}" if b else ""))
+
+
+def _physics_kw(drive: dict[str, Any] | None) -> dict[str, Any]:
+    return dict(DEFAULT_DRIVE if drive is None else drive)
+
+
+@contextlib.contextmanager
+def drive_simulator(directory: Path, layout: str,
+                    drive: dict[str, Any] | None = None) -> Iterator[SimProcess]:
+    """The bench simulator (`bench._common.bench_scenario`, no operators) with `drive` on
+    every stage axis; stopped on exit."""
+    sc = bench_scenario(directory, operators={}, layout=layout)
+    for dev in ("left", "right"):
+        axes = sc["devices"][dev].setdefault("axes", {})
+        for ax in ("x", "y"):
+            axes.setdefault(ax, {}).update(_physics_kw(drive))
+    sim = start_sim(sc, directory)
+    try:
+        yield sim
+    finally:
+        sim.stop()
 
 
 def _ctl(sim: SimProcess, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
@@ -190,9 +249,11 @@ def run_daemon(sim: SimProcess, directory: Path, layout: str, time_align: bool, 
     the key left out (the config's default, "auto")."""
     window_s = 0.5 if smoke else 1.0 if quick else 2.0
     rows: dict[str, Any] = {}
-    # following error 5 mm: the simulated stage follows each setpoint as a time-optimal step;
-    # at the 30-70 Hz of an RTU bus on a loaded machine it lags more than 1 mm at 40 mm/s during
-    # the 60 mm step, and that trip would end the run rather than measure it
+    # following error 5 mm: during the 60 mm step the drives get no feed-forward (the
+    # limiter's steps are standing setpoints): the profile drive follows each as a
+    # time-optimal step, the position loop lags v/Kp (the sqrt section beyond a/Kp: ~1.7 mm at
+    # 40 mm/s and Kp 40/s); at the 30-70 Hz of an RTU bus on a loaded machine either exceeds
+    # 1 mm, and that trip would end the run rather than measure it
     update: dict[str, Any] = {
         "loop": {"time_align": time_align} | (
             {} if latch is None else {"broadcast_latch": latch}),
@@ -310,19 +371,21 @@ def _daemon_row(rig: Any) -> dict[str, Any]:
 
 
 def run(layouts: Sequence[str] = LAYOUTS, quick: bool = False, smoke: bool = False,
-        variants: Sequence[str] | None = None) -> dict[str, Any]:
+        variants: Sequence[str] | None = None,
+        drive: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every layout, each variant (`VARIANTS`; default all, `smoke`: off and on) in turn, one
-    simulator per layout."""
+    simulator per layout, its stages on the drive model `drive` (default `DEFAULT_DRIVE`)."""
     if variants is None:
         variants = ("off", DEFAULT_VARIANT) if smoke else ALL_VARIANTS
+    drive = _physics_kw(drive)
     out: dict[str, Any] = {"machine": machine(), "quick": quick, "smoke": smoke,
-                           "variants": list(variants), "layouts": {}}
+                           "variants": list(variants), "drive": drive, "layouts": {}}
     with tempfile.TemporaryDirectory(prefix="dsdyn-") as tmp:
         for layout in layouts:
             d = Path(tmp) / layout
             d.mkdir()
             res: dict[str, Any] = {}
-            with simulator(d, operators={}, layout=layout) as sim:
+            with drive_simulator(d, layout, drive) as sim:
                 for key in variants:
                     if key == DEFAULT_VARIANT:
                         res[key] = run_daemon(sim, d / key, layout, True, quick, smoke,
@@ -403,6 +466,8 @@ def markdown(res: dict[str, Any], heading: bool = False) -> str:
             lines.append(f"- {LAYOUT_NAMES[layout]}, {VARIANT_NAMES[key]}: daemon "
                          f"{d['state']}, {d['rate_hz']:.0f} Hz, {d['overruns']} overruns"
                          + (f", fault: {d['fault']}" if d["fault"] else ""))
+    lines.append(f"- stages: the simulator's {drive_label(_physics_kw(res.get('drive')))}")
+    lines += [f"- {line}" for line in goal_lines(res)]
     if heading:
         g = goal(res)
         lines += ["", "Goal: x-parallax p99 <= 2 µm and y-parallax p99 <= 1 µm at 5 mm/s on one "
@@ -418,7 +483,9 @@ def markdown(res: dict[str, Any], heading: bool = False) -> str:
         lines += ["",
                   "Free of the machine's load (the same figures from the daemon's own planner "
                   "on a modelled timeline, and the simulator's axis model alone):", "",
-                  closed_loop_markdown(), closed_loop_markdown(0.003), model_markdown()]
+                  closed_loop_markdown(drive=res.get("drive")),
+                  closed_loop_markdown(0.003, drive=res.get("drive")),
+                  model_markdown(drive=res.get("drive"))]
     return "\n".join(lines) + "\n"
 
 
@@ -427,7 +494,7 @@ def markdown(res: dict[str, Any], heading: bool = False) -> str:
 
 def model_row(speed_mm_s: float, period_s: float, skew_s: float, aligned: bool,
               feed_forward: bool, jitter: float = 0.2, seconds: float = 5.0,
-              seed: int = 1) -> dict[str, float]:
+              seed: int = 1, drive: dict[str, Any] | None = None) -> dict[str, float]:
     """The two stages' x alone, in the simulator's own axis model (hil_tests.sim.physics,
     1 kHz): both follow a ramp at `speed_mm_s` through setpoints written every `period_s`
     (± `jitter` of it), the right one `skew_s` after the left; `aligned`: each setpoint is the
@@ -440,7 +507,7 @@ def model_row(speed_mm_s: float, period_s: float, skew_s: float, aligned: bool,
     from hil_tests.sim.physics import AxisPhysics
 
     rnd = random.Random(seed)
-    left, right = AxisPhysics(), AxisPhysics()
+    left, right = AxisPhysics(**_physics_kw(drive)), AxisPhysics(**_physics_kw(drive))
     writes: list[tuple[float, int, float]] = []
     t = 0.0
     while t < seconds + 1.0:
@@ -459,7 +526,8 @@ def model_row(speed_mm_s: float, period_s: float, skew_s: float, aligned: bool,
             sp[writes[j][1]] = (writes[j][2], writes[j][0])
             j += 1
         for ax, (p, tw) in zip((left, right), sp, strict=True):
-            ax.step(p + (speed_mm_s * (now - tw) if feed_forward else 0.0), dt)
+            ax.step(p + (speed_mm_s * (now - tw) if feed_forward else 0.0), dt,
+                    speed_mm_s if feed_forward else 0.0)
         if now > 1.0:
             diffs.append(abs(left.pos_mm - right.pos_mm) * 1000.0)
             lags.append((speed_mm_s * now - left.pos_mm) * 1000.0)
@@ -467,18 +535,21 @@ def model_row(speed_mm_s: float, period_s: float, skew_s: float, aligned: bool,
             "xpar_max": max(diffs), "lag_med": statistics.median(lags)}
 
 
-def model_markdown(period_s: float = 0.028, skew_s: float = 0.008) -> str:
+def model_markdown(period_s: float = 0.028, skew_s: float = 0.008,
+                   drive: dict[str, Any] | None = None) -> str:
     """The model's table: today, time-aligned, time-aligned + feed-forward."""
-    lines = [f"Kinematic model (`python -m bench.dynamic --model`): setpoints every "
+    lines = [f"Kinematic model (`python -m bench.dynamic --model{drive_opts(_physics_kw(drive))}`"
+             f"): setpoints every "
              f"{period_s * 1e3:.0f} ms ± 20 %, the right stage's {skew_s * 1e3:.0f} ms after "
-             f"the left's, the simulator's axis model (50 mm/s, 500 mm/s², 1 kHz).", "",
+             f"the left's, the simulator's axis model ({drive_label(_physics_kw(drive))}, "
+             "50 mm/s, 500 mm/s², 1 kHz).", "",
              "| speed | setpoints | x-par median µm | x-par p99 | lag median µm |",
              "|---|---|---|---|---|"]
     for v in SPEEDS_MM_S:
         for name, al, ff in (("encoder instant (today)", False, False),
                              ("time-aligned", True, False),
                              ("time-aligned + velocity feed-forward", True, True)):
-            r = model_row(v, period_s, skew_s, al, ff)
+            r = model_row(v, period_s, skew_s, al, ff, drive=drive)
             lines.append(f"| {v:g} mm/s | {name} | {_f(r['xpar_med'])} | {_f(r['xpar_p99'])} | "
                          f"{_f(r['lag_med'])} |")
     return "\n".join(lines) + "\n"
@@ -503,7 +574,8 @@ FRAMES = {"enc": (8, 19), "fc23": (19, 19), "fc16v": (17, 8),
 def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float = 3.0,
                     seed: int = 1, jitter_s: float = 0.0005, turnaround_s: float = 0.0005,
                     step_mm: float = 0.0, latch: bool = False, linear_drive_s: float = 0.0,
-                    lookahead_ff: bool = False) -> dict[str, float]:
+                    lookahead_ff: bool = False,
+                    drive: dict[str, Any] | None = None) -> dict[str, float]:
     """|x-parallax| median / p99 / max, |y-parallax| p99 and the lag median (µm) of wheel_x
     at `speed_mm_s` of left-stage speed in point mode on the demo orientation, the daemon's
     planner with `variant` (`VARIANTS`) on `layout`: RTU frames at 115200 with a device
@@ -514,8 +586,9 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
     reply), both stages take their setpoints at its end (the variant `default` of the live
     bench with `on`). `linear_drive_s` > 0: an experiment, not the simulator's model: each
     drive a linear first-order position loop with that time constant (plus the feed-forward)
-    instead of the time-optimal tracker. `lookahead_ff`: the planner's experiment of that name
-    (`service.motion.SetpointPlanner.lookahead_ff`, off by default)."""
+    instead of the simulator's drive model. `lookahead_ff`: the planner's experiment of that
+    name (`service.motion.SetpointPlanner.lookahead_ff`, off by default). `drive`: the
+    simulator's drive model (`DEFAULT_DRIVE` when None; `drive_spec`)."""
     import random
 
     from hil_tests.sim.devices import FF_HOLD_S
@@ -545,7 +618,7 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
     q0 = (start.xl_mm, start.yl_mm, start.xr_mm, start.yr_mm)
     ref = ProbeReference.at_rest(stereo, q0, (0.0, 0.0, 0.0), gear.per_count[0],
                                  gear.per_count[1], gear.per_count[2])
-    phys = [AxisPhysics(pos_mm=q) for q in q0]
+    phys = [AxisPhysics(pos_mm=q, **_physics_kw(drive)) for q in q0]
     drive = [[q, 0.0, 0.0] for q in q0]  # setpoint, feed-forward, its arrival time
     safety = StageSafety(limits, q0)  # type: ignore[arg-type]
     shared = layout == "rtu-shared"
@@ -660,21 +733,23 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
             "xpar_max": max(xs), "ypar_p99": pct(ys, 0.99), "lag_med": statistics.median(lags)}
 
 
-def closed_loop_markdown(jitter_s: float = 0.0005) -> str:
+def closed_loop_markdown(jitter_s: float = 0.0005, drive: dict[str, Any] | None = None) -> str:
     """The closed-loop model's table: every layout and speed, the three variants."""
     keys = list(VARIANTS)
     arrow = " → ".join(keys)
-    lines = [f"Closed-loop model (`python -m bench.dynamic --model`): the daemon's planner "
-             f"(service.motion) and the simulator's drive model (hil_tests.sim.physics, "
-             f"feed-forward included) on a modelled bus timeline: RTU frames at 115200, device "
-             f"turnaround 0.5 ms + U(0, {jitter_s * 1e3:g}) ms, the loop's compute 0.3 ms + "
-             f"U(0, {jitter_s * 1e3:g}) ms, RTU loops bus-bound (ceiling 100 Hz), TCP 250 Hz; "
+    lines = [f"Closed-loop model (`python -m bench.dynamic --model"
+             f"{drive_opts(_physics_kw(drive))}`): the daemon's planner "
+             f"(service.motion) and the simulator's drive model (hil_tests.sim.physics: "
+             f"{drive_label(_physics_kw(drive))}) on a modelled bus timeline: RTU frames at "
+             f"115200, device turnaround 0.5 ms + U(0, {jitter_s * 1e3:g}) ms, the loop's "
+             f"compute 0.3 ms + U(0, {jitter_s * 1e3:g}) ms, RTU loops bus-bound (ceiling "
+             "100 Hz), TCP 250 Hz; "
              f"point mode on the demo orientation, wheel_x at a constant rate.", "",
              f"| layout | speed | x-par median µm ({arrow}) | x-par p99 | x-par max | "
              "y-par p99 | lag median µm |", "|---|---|---|---|---|---|---|"]
     for layout in LAYOUTS:
         for v in SPEEDS_MM_S:
-            rows = [closed_loop_row(layout, v, k, jitter_s=jitter_s) for k in keys]
+            rows = [closed_loop_row(layout, v, k, jitter_s=jitter_s, drive=drive) for k in keys]
 
             def seq(key: str, rows: list[dict[str, float]] = rows) -> str:
                 return " → ".join(_f(r[key]) for r in rows)
@@ -683,7 +758,7 @@ def closed_loop_markdown(jitter_s: float = 0.0005) -> str:
                          f"{seq('xpar_p99')} | {seq('xpar_max')} | {seq('ypar_p99')} | "
                          f"{seq('lag_med')} |")
         rows = [closed_loop_row(layout, 1.0, k, jitter_s=jitter_s, step_mm=STEP_MM,
-                                seconds=3.5) for k in keys]
+                                seconds=3.5, drive=drive) for k in keys]
         cells = [" → ".join(_f(r[key]) for r in rows)
                  for key in ("xpar_med", "xpar_p99", "xpar_max", "ypar_p99")]
         lines.append(f"| {LAYOUT_NAMES[layout]} | {STEP_MM:g} mm step | {' | '.join(cells)} | "
@@ -692,20 +767,22 @@ def closed_loop_markdown(jitter_s: float = 0.0005) -> str:
 
 
 def step_model_markdown(jitter_s: float = 0.0005, linear_drive_s: float = 0.0,
-                        lookahead_ff: bool = False, turnaround_s: float = 0.0005) -> str:
+                        lookahead_ff: bool = False, turnaround_s: float = 0.0005,
+                        drive: dict[str, Any] | None = None) -> str:
     """The closed-loop model's 60 mm step rows: every layout, the variants off / align / on
     and the shipped defaults (`default`: on one shared RTU bus latch + feed-forward, elsewhere
     align); `linear_drive_s` > 0 the experiment's linear drive instead of the simulator's."""
     keys = (*VARIANTS, DEFAULT_VARIANT)
-    drive = (f"a linear position loop (time constant {linear_drive_s * 1e3:g} ms) + "
-             "feed-forward (an experiment, not the simulator's model)" if linear_drive_s
-             else "the simulator's drive model (hil_tests.sim.physics)")
+    what = (f"a linear position loop (time constant {linear_drive_s * 1e3:g} ms) + "
+            "feed-forward (an experiment, not the simulator's model)" if linear_drive_s
+            else f"the simulator's {drive_label(_physics_kw(drive))} (hil_tests.sim.physics)")
     opts = (f"{f' --linear-drive-ms {linear_drive_s * 1e3:g}' if linear_drive_s else ''}"
+            f"{'' if linear_drive_s else drive_opts(_physics_kw(drive))}"
             f"{' --lookahead-ff' if lookahead_ff else ''}"
             f" --jitter-ms {jitter_s * 1e3:g} --turnaround-ms {turnaround_s * 1e3:g}")
     lines = [f"Closed-loop model, 60 mm step of wheel_x (`python -m bench.dynamic --model-step"
              f"{opts}`): the daemon's planner"
-             f"{' (lookahead_ff on)' if lookahead_ff else ''} and {drive}, RTU turnaround "
+             f"{' (lookahead_ff on)' if lookahead_ff else ''} and {what}, RTU turnaround "
              f"{turnaround_s * 1e3:g} ms + U(0, {jitter_s * 1e3:g}) ms, the controller's dt "
              "(`cycle_dt`).", "",
              f"| layout | x-par median µm ({' → '.join(keys)}) | x-par p99 | x-par max | "
@@ -718,7 +795,7 @@ def step_model_markdown(jitter_s: float = 0.0005, linear_drive_s: float = 0.0,
             rows.append(closed_loop_row(layout, 1.0, var, jitter_s=jitter_s, step_mm=STEP_MM,
                                         seconds=3.5, latch=latch, turnaround_s=turnaround_s,
                                         linear_drive_s=linear_drive_s,
-                                        lookahead_ff=lookahead_ff))
+                                        lookahead_ff=lookahead_ff, drive=drive))
         cells = [" → ".join(_f(r[key]) for r in rows)
                  for key in ("xpar_med", "xpar_p99", "xpar_max", "ypar_p99")]
         lines.append(f"| {LAYOUT_NAMES[layout]} | {' | '.join(cells)} |")
@@ -739,6 +816,48 @@ def goal(res: dict[str, Any], variant: str | None = None) -> dict[str, Any]:
         return {"met": None, "variant": variant}
     return {"met": row["xpar_p99"] <= GOAL["xpar_p99"] and row["ypar_p99"] <= GOAL["ypar_p99"],
             "xpar_p99": row["xpar_p99"], "ypar_p99": row["ypar_p99"], "variant": variant}
+
+
+GOAL_MOTIONS = ("5 mm/s", "60 mm step")
+
+
+def goal_checks(res: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's limits (x-par p99 <= 2 µm, y-par p99 <= 1 µm) for every layout and variant
+    measured, at 5 mm/s and during the 60 mm step: one entry each (`met` None: not measured,
+    or the row void because the daemon faulted or the stages did not go)."""
+    out = []
+    for layout, by in res["layouts"].items():
+        for variant, rows in by.items():
+            for motion in GOAL_MOTIONS:
+                row = rows.get(motion)
+                entry: dict[str, Any] = {"layout": layout, "variant": variant,
+                                         "motion": motion, "met": None}
+                if row is not None:
+                    entry |= {"xpar_p99": row["xpar_p99"], "ypar_p99": row["ypar_p99"],
+                              "state": row.get("state", "running")}
+                    if entry["state"] == "running":
+                        entry["met"] = bool(row["xpar_p99"] <= GOAL["xpar_p99"]
+                                            and row["ypar_p99"] <= GOAL["ypar_p99"])
+                out.append(entry)
+    return out
+
+
+def goal_lines(res: dict[str, Any]) -> list[str]:
+    """`goal_checks` as one line per layout and variant."""
+    lines = []
+    checks = res.get("goal_checks") or goal_checks(res)
+    seen: dict[tuple[str, str], list[str]] = {}
+    for c in checks:
+        cell = (f"{c['motion']} " + ("not measured" if "xpar_p99" not in c else
+                                     f"x {_f(c['xpar_p99'])} / y {_f(c['ypar_p99'])} µm "
+                                     + ("met" if c["met"] else "MISSED" if c["met"] is False
+                                        else f"void ({c['state']})")))
+        seen.setdefault((c["layout"], c["variant"]), []).append(cell)
+    for (layout, variant), cells in seen.items():
+        lines.append(f"goal (x-par p99 <= {GOAL['xpar_p99']:g} µm, y-par p99 <= "
+                     f"{GOAL['ypar_p99']:g} µm), {LAYOUT_NAMES[layout]}, "
+                     f"{VARIANT_NAMES.get(variant, variant)}: {'; '.join(cells)}")
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -763,19 +882,31 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                          "the simulator's (an experiment)")
     ap.add_argument("--lookahead-ff", action="store_true",
                     help="with --model-step: the planner's lookahead_ff experiment")
+    ap.add_argument("--drive", choices=("position-loop", "profile"), default="position-loop",
+                    help="the simulator's stage drive model, live and in the models "
+                         "(hil_tests/sim/physics.py; default position-loop, the simulator's "
+                         "default; profile: the time-optimal tracker of the earlier figures)")
+    ap.add_argument("--kp", type=float, default=DEFAULT_KP_PER_S,
+                    help="position-loop gain (1/s) of --drive position-loop")
+    ap.add_argument("--kv-hz", type=float, default=DEFAULT_KV_HZ,
+                    help="velocity-loop bandwidth (Hz) of --drive position-loop")
+    ap.add_argument("--braking", type=float, default=0.0,
+                    help="mm/s²: --drive position-loop with ArduPilot's sqrt_controller shaping "
+                         "(0: the drive's plain linear loop)")
     ap.add_argument("--jitter-ms", type=float, default=0.5,
                     help="with --model-step: the device turnaround's and compute's jitter")
     ap.add_argument("--turnaround-ms", type=float, default=0.5,
                     help="with --model-step: the device turnaround")
     args = ap.parse_args(argv)
+    drive = drive_spec(args.drive, args.kp, args.kv_hz, args.braking)
     if args.model_step:
         print(step_model_markdown(args.jitter_ms * 1e-3, args.linear_drive_ms * 1e-3,
-                                  args.lookahead_ff, args.turnaround_ms * 1e-3))
+                                  args.lookahead_ff, args.turnaround_ms * 1e-3, drive=drive))
         return {}
     if args.model:
-        print(model_markdown())
-        print(closed_loop_markdown())
-        print(closed_loop_markdown(0.003))
+        print(model_markdown(drive=drive))
+        print(closed_loop_markdown(drive=drive))
+        print(closed_loop_markdown(0.003, drive=drive))
         return {}
     layouts = [x for x in args.layouts.split(",") if x]
     bad = [x for x in layouts if x not in LAYOUTS]
@@ -787,8 +918,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     badv = [x for x in variants if x not in every]
     if badv:
         ap.error(f"unknown variant {badv[0]!r} (variants: {', '.join(every)})")
-    res = run(layouts, args.quick, variants=variants)
+    res = run(layouts, args.quick, variants=variants, drive=drive)
     res["goal"] = goal(res)
+    res["goal_checks"] = goal_checks(res)
     for k in LATCH_VARIANTS:
         if k in variants:
             res[f"goal_{k}"] = goal(res, k)
@@ -796,6 +928,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
     res["wall_s"] = time.monotonic() - t
     print(markdown(res))
+    print(f"stages: the simulator's {drive_label(drive)}")
+    for line in goal_lines(res):
+        print(line)
     print(f"goal (x-par p99 <= 2 µm, y-par p99 <= 1 µm at 5 mm/s, shared RTU, time_align on): "
           f"{res['goal']}; {res['wall_s']:.0f} s")
     for k in LATCH_VARIANTS:
