@@ -84,7 +84,9 @@ def test_world_samples_every_physics_step_through_the_control_api() -> None:
     assert out["armed"] and out["samples"] == 0
     right = w.devices["right"]
     assert isinstance(right, StageModel)
-    right.axes["x"].setpoint_mm += 0.002  # the right stage drifts 2 µm in x
+    # the right stage drifts 2 µm in x (put there at rest: the probe's figure, not how fast
+    # the drive model gets there)
+    right.set_position("x", right.axes["x"].phys.pos_mm + 0.002)
     w.advance(0.1)
     got = api.handle("GET", "/probe", {"from_t_s": ["0.05"]}, None)
     assert got["samples"] == 100  # one per 1 ms step
