@@ -107,17 +107,23 @@ def _physics_kw(drive: dict[str, Any] | None) -> dict[str, Any]:
     return dict(DEFAULT_DRIVE if drive is None else drive)
 
 
-@contextlib.contextmanager
-def drive_simulator(directory: Path, layout: str,
-                    drive: dict[str, Any] | None = None) -> Iterator[SimProcess]:
-    """The bench simulator (`bench._common.bench_scenario`, no operators) with `drive` on
-    every stage axis; stopped on exit."""
+def drive_scenario(directory: Path, layout: str,
+                   drive: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The bench scenario (`bench._common.bench_scenario`, no operators) with `drive` (default
+    `DEFAULT_DRIVE`) on every stage axis."""
     sc = bench_scenario(directory, operators={}, layout=layout)
     for dev in ("left", "right"):
         axes = sc["devices"][dev].setdefault("axes", {})
         for ax in ("x", "y"):
             axes.setdefault(ax, {}).update(_physics_kw(drive))
-    sim = start_sim(sc, directory)
+    return sc
+
+
+@contextlib.contextmanager
+def drive_simulator(directory: Path, layout: str,
+                    drive: dict[str, Any] | None = None) -> Iterator[SimProcess]:
+    """The bench simulator on `drive_scenario`; stopped on exit."""
+    sim = start_sim(drive_scenario(directory, layout, drive), directory)
     try:
         yield sim
     finally:
