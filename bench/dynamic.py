@@ -25,7 +25,14 @@ forward on the shared bus, time alignment alone elsewhere).
 
     .venv/bin/python -m bench.dynamic [--quick] [--layouts rtu-shared,rtu-three,tcp]
                                       [--variants off,align,on,latch,latch_ff,default]
-                                      [--json FILE]
+                                      [--drive position-loop|profile] [--kp 40] [--kv-hz 40]
+                                      [--braking 0] [--json FILE]
+
+The simulator's stages follow their setpoints by the drive model `--drive` (default the
+simulator's: a position loop with velocity feed-forward, Kp 40/s, velocity loop 40 Hz; `profile`:
+the time-optimal tracker of the figures before issue 14's fifth pass), in the live run and in the
+models (`--model`, `--model-step`). For each layout and variant it prints the issue's goal check
+(x-par p99 <= 2 µm, y-par p99 <= 1 µm) at 5 mm/s and during the 60 mm step.
 """
 
 from __future__ import annotations
