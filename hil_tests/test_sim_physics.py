@@ -307,11 +307,13 @@ def test_position_loop_tracks_a_constant_velocity_reference_with_feed_forward_wi
 
 
 @settings(max_examples=60, deadline=None, database=None)
-@given(v=st.floats(-40.0, 40.0), gains=_GAINS)
+@given(v=st.floats(0.1, 40.0) | st.floats(-40.0, -0.1) | st.just(0.0), gains=_GAINS)
 def test_position_loop_without_feed_forward_lags_v_over_kp(
         v: float, gains: tuple[float, float]) -> None:
     """The same reference without feed-forward: the linear loop's steady lag is v/Kp (less the
-    one physics step by which the loop's sample of the target leads its position)."""
+    one physics step by which the loop's sample of the target leads its position). Below
+    ~0.05 mm/s the reference moves less than the at-rest snap (`SNAP_MM`) per step and the
+    axis snaps onto it (a lag of a fraction of a µm becomes 0): not this test's case."""
     kp, kv = gains
     ax = _loop(kp, kv)
     for i in range(1, 3001):  # 3 s: within the travel at 40 mm/s
