@@ -445,18 +445,25 @@ class Controller:
     async def _read(self, now: float) -> Readings:
         """The encoder reading at this cycle's deadline and the previous cycle's stage
         exchanges (on a bus shared with the encoders the stages first: the last exchanges
-        finish before the encoder slot starts), the commands and the store's answers.
+        finish before the encoder slot starts, and its deadline counts from then), the
+        commands and the store's answers.
         One budget per cycle (config.deadline_offsets_s): every exchange has a deadline, the
         drivers retry only while time is left, so a silent device costs at most its slot."""
         r = self._readings
-        enc_job = self._inst.encoders.read(now + self.deadline_offsets_s[0])
         if self._stage_shares_enc_bus:
             await self._collect_stages(r)
+            # the encoder slot starts when the bus is free: the stage exchanges (issued by the
+            # last cycle, slots of their own from their issue) may still have been running at
+            # `now`; counted from `now`, slow but answering stages on a loaded machine left the
+            # encoders a few ms ("FC04: no reply within 0.004 s") and that miss was booked as
+            # the encoders' silence (lost contact latched at start-up and in the e2e suite)
             r.enc_issue_s = self._clock()
+            enc_job = self._inst.encoders.read(r.enc_issue_s + self.deadline_offsets_s[0])
             r.enc, r.enc_error, r.enc_kind, lat = self._book(self._dev_enc,
                                                              await self._timed(enc_job))
         else:
             r.enc_issue_s = now
+            enc_job = self._inst.encoders.read(now + self.deadline_offsets_s[0])
             r.enc, r.enc_error, r.enc_kind, lat = self._book(self._dev_enc,
                                                              await self._timed(enc_job))
             await self._collect_stages(r)

@@ -145,3 +145,59 @@ async def test_a_silent_device_costs_the_budget_and_the_stages_still_get_stop(
         ctl.request_stop()
         await asyncio.to_thread(ctl.join, TIMEOUT_S)
         store.close()
+
+
+async def test_on_a_shared_bus_the_encoder_slot_starts_when_the_stage_exchanges_are_in(
+        tmp_path: Path) -> None:
+    """Slow but answering stages (a loaded machine: each takes most of its slot) still leave
+    the encoders their whole slot: the encoder deadline counts from the end of the previous
+    cycle's stage exchanges, not from the cycle start (from the cycle start, those stages left
+    the encoders a few ms, and that miss counted as the encoders' silence: lost contact)."""
+    stereo = OrientationModel.model_validate(orientation_doc()).to_solver()
+    inst = FakeInstrument()
+    inst.left.x_mm, inst.left.y_mm = stereo.left.project(460.0, 5.0, 100.0)
+    inst.right.x_mm, inst.right.y_mm = stereo.right.project(460.0, 5.0, 100.0)
+    enc = _Silent(inst.encoders.read, "encoders")
+    inst.encoders.read = enc  # type: ignore[method-assign]
+    stage_done: list[float] = []
+    real = inst.right.exchange
+
+    async def slow_right(*args: Any) -> Any:
+        await asyncio.sleep(0.02)  # answers, within its 30 ms slot, after the next cycle start
+        try:
+            return await real(*args)
+        finally:
+            stage_done.append(time.monotonic())
+
+    inst.right.exchange = slow_right  # type: ignore[method-assign]
+    d = _shared_rtu(_data(tmp_path), 0.01)  # the fake devices share one bus ("fake")
+    d["loop"].update({"initial_mode": "point", "auto_enable": True, "cycle_budget_s": 0.09,
+                      "rtu_ceiling_hz": 200.0})
+    cfg = parse_config(d)
+    slot_s = cfg.deadline_offsets_s()["encoders"]
+    assert slot_s == pytest.approx(0.03)
+    store = PointStore(tmp_path / "s.sqlite")
+    ctl = Controller(cfg, inst, store, stereo=stereo)
+    ctl.start()
+    try:
+        assert await asyncio.to_thread(ctl.wait_ready, TIMEOUT_S)
+        await _until(lambda: ctl.snapshot().state == "running", "running")
+        n_enc = len(enc.calls)
+        await _until(lambda: len(enc.calls) > n_enc + 20, "20 more cycles")
+        calls, done = enc.calls[n_enc:], list(stage_done)
+        # every encoder read after a stage exchange: its deadline is its whole slot after the
+        # end of the last stage exchange before it (orders of events on one clock)
+        checked = 0
+        for t, deadline in calls:
+            before = [x for x in done if x <= t]
+            if before:
+                assert deadline is not None and deadline >= before[-1] + slot_s, (t, deadline)
+                checked += 1
+        assert checked >= 20
+        assert ctl.snapshot().state == "running"
+        enc_dev = next(x for x in ctl.snapshot().devices if x.name == "encoders")
+        assert enc_dev.missed == 0
+    finally:
+        ctl.request_stop()
+        await asyncio.to_thread(ctl.join, TIMEOUT_S)
+        store.close()
