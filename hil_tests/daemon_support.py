@@ -130,10 +130,13 @@ class DaemonProcess:
             if pred(last):
                 return last
             time.sleep(0.02)
+        # the daemon's log tail too: a CI run keeps no temporary directory, and a fault's
+        # cause (a latched "lost contact" at start-up, a period trip) is in its stderr
         raise AssertionError(f"timed out waiting for {what}; last status: "
                              f"state={last.get('state')} mode={last.get('mode')} "
                              f"fault={last.get('fault')!r} solver_error="
-                             f"{last.get('solver_error')!r}")
+                             f"{last.get('solver_error')!r}; loop={last.get('loop')!r}\n"
+                             f"daemon log (tail):\n{self.log()[-2000:]}")
 
     def terminate(self, timeout_s: float = 20.0) -> int:
         """SIGTERM and wait; returns the exit code."""
