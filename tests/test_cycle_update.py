@@ -245,6 +245,36 @@ def test_reset_is_refused_while_a_device_is_silent(tmp_path: Path) -> None:
     assert "right_stage not answering" in err.reason
 
 
+def test_a_single_miss_after_the_link_came_back_does_not_refuse_the_reset(
+        tmp_path: Path) -> None:
+    """Out of contact is silent for comm_loss_trip_ms, as for the trip: one exchange the
+    encoders missed since they answered (a busy machine) is ridden through, not "not
+    answering"; the stage still silent then is refused until it answers."""
+    rig = Rig(tmp_path)
+    rig.start()
+    rig.run_until_running()
+    while rig.u.st.state != "fault":
+        rig.cycle(right=False)
+    rig.cycle()  # the right stage answers again
+    rig.cycle(enc=False, commands=[_pending(Reset())])  # the encoders miss one exchange
+    (_p, res, err), = rig.u.replies
+    assert err is None and res is not None
+    assert rig.u.st.state == "disabled" and rig.u.fault.reason == ""
+    # silent for the trip time again: the reset is refused, naming it
+    for _ in range(3):
+        rig.cycle()
+    rig.u.replies.clear()
+    rig.cycle(commands=[_pending(Enable())])
+    assert rig.u.st.state == "running"
+    while rig.u.st.state != "fault":
+        rig.cycle(right=False)
+    rig.u.replies.clear()
+    rig.cycle(right=False, enc=False, commands=[_pending(Reset())])
+    (_p, res, err), = rig.u.replies
+    assert res is None and isinstance(err, CommandRejected)
+    assert err.reason.endswith("right_stage not answering")
+
+
 def test_a_comm_watchdog_alarm_during_start_up_is_cleared_after_it_is_a_fault(
         tmp_path: Path) -> None:
     rig = Rig(tmp_path)

@@ -138,12 +138,14 @@ class CommSupervisor:
                                     if b == buses[0])
         self.last_ok_s = {n: -math.inf for n in DEVICE_NAMES}  # (the fault latch reads it)
         self.n_silent = 0
+        self.t_s = -math.inf  # the latest reading's time (`note`'s `now`)
 
     def note(self, name: str, ok: bool, error: str, kind: str, now: float,
              issued_s: float, done_s: float) -> None:
         """Book one finished exchange of device `name`, issued at `issued_s`, ended at `done_s`
         (`kind`: the DriverError kind; `now`: when the readings were complete)."""
         d = self.devs[name]
+        self.t_s = now
         if ok:
             if d.silent:
                 d.silent = False
@@ -193,8 +195,14 @@ class CommSupervisor:
                 f"{d.missed} exchanges missed): {d.last_error}")
 
     def down(self) -> list[str]:
-        """The devices whose last exchange failed."""
-        return [n for n, d in self.devs.items() if not d.ok]
+        """The devices out of contact (a reset is refused while there are any): the last
+        exchange failed and no answer came for `comm_loss_trip_s` up to the latest reading. A
+        shorter silence is being ridden through, not "not answering": counted on the last
+        exchange alone, one miss of a busy machine right after the link came back refused the
+        operator's reset."""
+        now = self.t_s
+        return [n for n, d in self.devs.items()
+                if not d.ok and now - d.last_ok_s >= self.trip_s]
 
 
 class AlarmSupervisor:
