@@ -43,6 +43,7 @@ from hil_tests.test_e2e_modes import (
     assert_one_point,
     assert_stages,
 )
+from service.config import parse_config
 
 pytestmark = pytest.mark.hil
 
@@ -61,11 +62,21 @@ def scenario() -> dict[str, Any]:
 def daemon_config(sim: SimProcess, state_dir: Path) -> dict[str, Any]:
     """default.toml (gear, loop) with the example's bus, devices and trip bounds, wired to the
     sim's pty. Bus timeout 0.15 s, one retry (the example: 0.05 s, none): the simulator on a
-    shared 2-core machine sometimes answers later than 50 ms (a late reply garbles the next)."""
+    shared 2-core machine sometimes answers later than 50 ms (a late reply garbles the next).
+
+    Test-only period trip (these tests are not about it; the period trip is tested on the
+    setpoint stages): with those timeouts the cycle's six slots on the one bus are 0.15 s each
+    (0.9 s of transactions a cycle may take while every device answers), and the example's
+    400 ms (for its 50 ms slots, 0.3 s) tripped "cycle period 444 ms exceeds loop.max_period_ms
+    400" on a loaded machine while every drive answered. Here: the slots plus one period."""
     ex = tomllib.loads(EXAMPLE.read_text())
-    return example_config(sim, state_dir, EXAMPLE, bus={"timeout_s": 0.15, "retries": 1},
-                          loop={k: ex["loop"][k] for k in ("comm_loss_trip_ms",
-                                                           "rtu_max_period_s", "max_period_ms")})
+    cfg = example_config(sim, state_dir, EXAMPLE, bus={"timeout_s": 0.15, "retries": 1},
+                         loop={k: ex["loop"][k] for k in ("comm_loss_trip_ms",
+                                                          "rtu_max_period_s", "max_period_ms")})
+    parsed = parse_config(cfg)
+    cfg["loop"]["max_period_ms"] = round(
+        1000.0 * (max(parsed.deadline_offsets_s().values()) + parsed.period_s))
+    return cfg
 
 
 def cia(sim: SimProcess, name: str) -> dict[str, Any]:
