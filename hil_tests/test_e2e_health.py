@@ -77,8 +77,14 @@ def test_tcp_status_counts_errors_by_kind_and_has_no_wire_time(
                        and _devices(s)["right_stage"]["errors_by_kind"].get("exception", 0) >= 1,
                        "the busy reply counted and retried")
     assert st["state"] != "fault" and _devices(st)["right_stage"]["consecutive_errors"] == 0
+    left0 = _devices(d.status())["left_stage"]["errors_by_kind"].get("timeout", 0)
     sim.control.inject(kind="no_response", device="right")
     st = d.wait_status(lambda s: s["state"] == "fault"
-                       and _devices(s)["right_stage"]["errors_by_kind"].get("timeout", 0) >= 2,
+                       and _devices(s)["right_stage"]["errors_by_kind"].get("timeout", 0) >= 5,
                        "timeouts of the right stage counted")
-    assert _devices(st)["left_stage"]["errors_by_kind"].get("timeout", 0) == 0
+    # the silence is booked on the silent device (the fault names it), not on the left stage on
+    # its own bus; a loaded machine may make the simulator miss the left's 50 ms once meanwhile
+    # (ridden through: 2 timeouts seen at 4 hogs), so a count, never "no timeout at all"
+    assert "lost contact with right_stage" in st["fault"], st["fault"]
+    left = _devices(st)["left_stage"]["errors_by_kind"].get("timeout", 0) - left0
+    assert left < _devices(st)["right_stage"]["errors_by_kind"]["timeout"], (left, st["devices"])
