@@ -242,3 +242,61 @@ def test_the_alarm_grace_after_a_reset_is_time_with_a_minimum_of_readings(
         assert n < 10_000
     assert n == suppressed
     assert "left_stage alarm (code 4" in reason
+
+
+# ---------------------------------------------------------------- the setpoint's own step
+def _staircase(sup: FollowingErrorSupervisor, rate_hz: float, v_mm_s: float,
+               lag_of_step: float, seconds: float = 3.0) -> str:
+    """A move at `v_mm_s` on a slow loop: the reference (the setpoint just written) jumps by
+    v/rate each sample and the stage, read right after the write, is `lag_of_step` of that
+    jump (and the 1 mm bound's worth short of nothing else) behind it. The first reason."""
+    step = v_mm_s / rate_hz
+    for k in range(int(seconds * rate_hz)):
+        ref = (k * step, 0.0, 0.5 * k * step, 0.0)
+        act = (ref[0] - lag_of_step * step, 0.0, ref[2] - lag_of_step * 0.5 * step, 0.0)
+        if reason := sup.check(ref, act, T0 + k / rate_hz):
+            return reason
+    return ""
+
+
+@pytest.mark.parametrize("lag_of_step", [0.5, 1.0])
+def test_a_stage_one_setpoint_step_behind_on_a_slow_loop_is_following(
+        tmp_path: Path, lag_of_step: float) -> None:
+    """At 10 Hz and 40 mm/s the setpoint jumps 4 mm a cycle; a stage that is still where the
+    previous setpoint sent it (the read follows the write at once) is following, not 4 mm off
+    its bound of 1 mm (the CiA 402 e2e rig tripped on this with 1.43 mm)."""
+    assert _staircase(_sup(tmp_path), 10.0, 40.0, lag_of_step) == ""
+
+
+def test_a_stage_that_stops_following_a_moving_setpoint_still_trips(tmp_path: Path) -> None:
+    """The same move with the stage stuck where it was: the error grows a step each cycle, far
+    past the allowance of one step, and trips on the time bound, naming the step."""
+    sup = _sup(tmp_path)
+    reason, n = "", 0
+    for k in range(100):
+        ref = (k * 4.0, 0.0, 0.0, 0.0)
+        n = k
+        if reason := sup.check(ref, (0.0, 0.0, 0.0, 0.0), T0 + k * 0.1):
+            break
+    assert reason.startswith("following error ")
+    assert "less its setpoint's own step 4.000 mm" in reason
+    assert reason.endswith("for 200 ms (limits.following_error_ms 200)")
+    # beyond 1 mm from the third sample on (k = 2: 8 mm less the 4 mm step), 2 gaps of
+    # 100 ms later it trips
+    assert n == 4
+
+
+def test_a_stage_two_steps_behind_trips(tmp_path: Path) -> None:
+    """Lagging two setpoint steps (4 mm at 20 mm/s, 10 Hz: one step of allowance plus 2 mm)
+    is beyond the bound."""
+    assert _staircase(_sup(tmp_path), 10.0, 20.0, 2.0).startswith("following error 2.000 mm")
+
+
+def test_after_a_reset_the_first_sample_has_no_allowance(tmp_path: Path) -> None:
+    """No previous reference (a start, an enable, a cycle that did not compare): the bound
+    alone, so a stage far off a setpoint that just reappeared counts as beyond it."""
+    sup = _sup(tmp_path)
+    assert sup.check((10.0, 0.0, 0.0, 0.0), (8.0, 0.0, 0.0, 0.0), T0) == ""
+    assert sup.samples == 1
+    sup.reset()
+    assert sup.prev is None and sup.samples == 0

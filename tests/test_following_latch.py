@@ -132,5 +132,6 @@ def test_a_stage_that_stops_following_under_the_latch_still_trips(tmp_path: Path
     assert rig.u.st.state == "fault"
     assert "following error" in rig.u.fault.reason
     assert "ms (limits.following_error_ms 200)" in rig.u.fault.reason
-    # the bound is passed once the latched setpoints are 1 mm away, then 200 ms on
-    assert cycles <= n <= cycles + 4, n
+    # the bound is passed once the latched setpoints are 1 mm plus their own last step away
+    # (accelerating at 400 mm/s² from rest at 25 Hz: the 4th cycle of the move), then 200 ms on
+    assert cycles <= n <= cycles + 6, n

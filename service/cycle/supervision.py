@@ -290,6 +290,12 @@ class FollowingErrorSupervisor:
     continuously for `limits.following_error_ms` (the reference: `following_reference`), on
     time, not on cycles: the same bound at 250 Hz as on a shared RTU bus at 36 Hz.
 
+    The exchange reads the actual positions right after it wrote the setpoints: a stage that
+    follows perfectly is still where the previous setpoint sent it. So each axis is allowed the
+    distance its own reference moved since the previous compared sample on top of the bound
+    (0 at rest: the bound alone; on a 10 Hz CiA 402 bus at 40 mm/s, 4 mm). A stage that does
+    not follow falls further behind every cycle and still trips.
+
     Time is passed in (the cycle's `Readings.t_s`), never read here. An excess runs from its
     first sample beyond the bound; each later sample beyond it adds the time since the previous
     one, but no single gap counts for more than half the bound: one stalled period (the period
@@ -297,7 +303,8 @@ class FollowingErrorSupervisor:
     three samples beyond the bound and the bound's time. A sample within the bound, or a cycle
     that does not compare (`reset`: not running, braking, no exchange collected), ends it."""
 
-    __slots__ = ("beyond_s", "bound_mm", "bound_ms", "bound_s", "last_s", "max_gap_s", "samples")
+    __slots__ = ("beyond_s", "bound_mm", "bound_ms", "bound_s", "last_s", "max_gap_s", "prev",
+                 "samples")
 
     def __init__(self, config: DaemonConfig) -> None:
         self.bound_mm = config.limits.following_error_mm
@@ -307,27 +314,39 @@ class FollowingErrorSupervisor:
         self.samples = 0  # in a row beyond the bound
         self.beyond_s = 0.0  # the time they count
         self.last_s = 0.0  # the timestamp of the last of them
+        self.prev: Quad | None = None  # the reference of the previous compared sample
 
     def reset(self) -> None:
-        """No excess running (a sample within the bound, or a cycle that did not compare)."""
+        """No excess running and no previous reference (a cycle that did not compare, an
+        enable, a reset)."""
         self.samples = 0
         self.beyond_s = 0.0
+        self.prev = None
 
     def check(self, sent: Quad, actual: Quad, t_s: float) -> str:
         """Compare the actual positions with the setpoints in effect when the exchange read
         them (`following_reference`), at the cycle's time `t_s` (monotonic s); the reason to
         latch, or ""."""
-        worst = max(abs(sent[0] - actual[0]), abs(sent[1] - actual[1]),
-                    abs(sent[2] - actual[2]), abs(sent[3] - actual[3]))
+        prev = self.prev if self.prev is not None else sent
+        self.prev = sent
+        worst = err = step = 0.0
+        for i in range(4):
+            e = abs(sent[i] - actual[i])
+            d = abs(sent[i] - prev[i])
+            if e - d > worst:
+                worst, err, step = e - d, e, d
         if worst <= self.bound_mm:
-            self.reset()
+            self.samples = 0
+            self.beyond_s = 0.0
             return ""
         if self.samples:
             self.beyond_s += min(max(t_s - self.last_s, 0.0), self.max_gap_s)
         self.samples += 1
         self.last_s = t_s
         if self.beyond_s + _FOLLOWING_EPS_S >= self.bound_s:
-            return (f"following error {worst:.3f} mm exceeds {self.bound_mm} mm for "
+            own = (f" (of {err:.3f} mm, less its setpoint's own step {step:.3f} mm)"
+                   if step > 0.0 else "")
+            return (f"following error {worst:.3f} mm{own} exceeds {self.bound_mm} mm for "
                     f"{self.beyond_s * 1000:.0f} ms (limits.following_error_ms "
                     f"{self.bound_ms:g})")
         return ""
