@@ -908,8 +908,9 @@ def _resolve_paths(cfg: DaemonConfig, base: Path) -> DaemonConfig:
 def config_warnings(cfg: DaemonConfig) -> list[str]:
     """What may be legitimate but usually is a mistake, one line per item, keyed like errors:
     a stage comm watchdog switched off, a field the profile ships no address for and the config
-    does not give (the profile's ``absent_warnings``), a serial port that is absent or not a
-    character device (the adapter may just be unplugged now)."""
+    does not give (the profile's ``absent_warnings``), a cycle whose bus slots add up to more
+    than the period trip, a serial port that is absent or not a character device (the adapter
+    may just be unplugged now)."""
     import stat
 
     out: list[str] = []
@@ -925,6 +926,16 @@ def config_warnings(cfg: DaemonConfig) -> list[str]:
         for name, why in prof.absent_warnings.items():  # fields with no shipped address
             if name not in (st.registers or {}):
                 out.append(f"{where}.registers.{name}: not given: {why}")
+    offsets = cfg.deadline_offsets_s()
+    worst_s = max(offsets.values(), default=0.0)
+    if worst_s > cfg.max_period_s:
+        last = max(offsets, key=lambda k: offsets[k])
+        out.append(f"loop.max_period_ms: a cycle in which the devices up to {last} use their "
+                   f"whole bus slots (one glitch that times them all out) takes "
+                   f"{worst_s * 1000:.0f} ms, more than the period trip's "
+                   f"{cfg.max_period_s * 1000:.0f} ms: it would latch 'the loop was stalled' "
+                   "instead of being ridden through; give loop.max_period_ms >= "
+                   f"{worst_s * 1000:.0f} or shorter bus timeouts")
     for name, bus in cfg.buses.items():
         if bus.kind != "rtu":
             continue

@@ -263,7 +263,10 @@ def test_a_valid_config_passes_with_its_warnings(tmp_path: Path,
     out = capsys.readouterr()
     assert "OK" in out.out
     warnings = out.err.splitlines()
-    assert len(warnings) == 3, warnings
+    assert len(warnings) == 4, warnings
+    # the RTU default timeout (one 200 ms slot) against the period trip of a 200 ms watchdog
+    assert any(w.split(": warning: ")[1].startswith("loop.max_period_ms: a cycle in which") and
+               "takes 200 ms, more than the period trip's 150 ms" in w for w in warnings)
     assert any("devices.left_stage.watchdog_ms: 0 switches the stage's comm watchdog off" in w
                for w in warnings)
     assert any("buses.left.port: cannot open" in w and "No such file" in w for w in warnings)

@@ -114,6 +114,24 @@ def test_watchdog_off_on_a_drive_warns_with_its_key() -> None:
     assert any(w.startswith("devices.stages.drive_xr.watchdog_ms: 0") for w in warns)
 
 
+def test_bus_slots_longer_than_the_period_trip_warn_naming_both() -> None:
+    """Six devices with 50 ms timeouts on one bus: a worst cycle of 300 ms. Under a period
+    trip of 250 ms check-config warns with both figures; at 350 ms it does not."""
+    d = four_drives()
+    d["buses"]["rs485"]["timeout_s"] = 0.05
+    d["loop"]["max_period_ms"] = 250
+    cfg = parse_config(d)
+    worst_ms = max(cfg.deadline_offsets_s().values()) * 1000
+    assert worst_ms == pytest.approx(300.0)
+    warns = [w for w in config_warnings(cfg) if w.startswith("loop.max_period_ms:")]
+    assert len(warns) == 1
+    assert "takes 300 ms, more than the period trip's 250 ms" in warns[0]
+    assert "loop.max_period_ms >= 300" in warns[0]
+    d["loop"]["max_period_ms"] = 350
+    assert not [w for w in config_warnings(parse_config(d))
+                if w.startswith("loop.max_period_ms:")]
+
+
 # --- the group adapters over fake devices -------------------------------------------------
 
 
