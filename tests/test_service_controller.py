@@ -155,9 +155,14 @@ async def test_encoder_loss_holds_the_setpoints_then_latches_and_stops(
     inst.encoders.fail = True
     await _until(lambda: ctl.snapshot().state == "fault", "fault")
     assert "lost contact with encoders" in ctl.snapshot().fault
-    await _until(lambda: len(inst.left.writes) > n_before + 5, "writes")
+    # the fault's snapshot can be published before that cycle's STOP write is booked (a busy
+    # machine): wait for the STOP itself, then a few writes after it
+    await _until(lambda: any(w[3] & CONTROL_STOP for w in inst.left.writes[n_before:]),
+                 "a STOP write")
+    first_stop = next(i for i, w in enumerate(inst.left.writes[n_before:])
+                      if w[3] & CONTROL_STOP)
+    await _until(lambda: len(inst.left.writes) > n_before + first_stop + 5, "writes")
     writes = inst.left.writes[n_before:]
-    first_stop = next(i for i, w in enumerate(writes) if w[3] & CONTROL_STOP)
     # ridden through until comm_loss_trip_ms: the silent cycles held the last setpoints (the
     # cycle in flight when the flag was set may still have read the encoders)
     held = writes[1:first_stop]
