@@ -83,31 +83,38 @@ PROFILE_DRIVE: dict[str, Any] = {"drive": "profile"}
 
 
 def drive_spec(kind: str = "position-loop", kp_per_s: float = DEFAULT_KP_PER_S,
-               kv_hz: float = DEFAULT_KV_HZ, braking_mm_s2: float = 0.0) -> dict[str, Any]:
-    """The axis spec keys of a drive model (`kind`: "profile" or "position-loop")."""
+               kv_hz: float = DEFAULT_KV_HZ, braking_mm_s2: float = 0.0,
+               a_max_mm_s2: float = 0.0) -> dict[str, Any]:
+    """The axis spec keys of a drive model (`kind`: "profile" or "position-loop");
+    `a_max_mm_s2` > 0: the drive's torque limit as an acceleration (the simulator's axis
+    `a_max_mm_s2`; 0: its default, 500), a sensitivity of the drive, not of the daemon."""
+    amax = {"a_max_mm_s2": a_max_mm_s2} if a_max_mm_s2 > 0.0 else {}
     if kind == "profile":
-        return dict(PROFILE_DRIVE)
+        return dict(PROFILE_DRIVE) | amax
     return {"drive": "position-loop", "kp_per_s": kp_per_s, "kv_hz": kv_hz,
-            "braking_mm_s2": braking_mm_s2}
+            "braking_mm_s2": braking_mm_s2} | amax
 
 
 def drive_label(drive: dict[str, Any]) -> str:
     """The drive model in words (the tables' headings)."""
+    amax = (f", torque limit a_max {drive['a_max_mm_s2']:g} mm/s²"
+            if drive.get("a_max_mm_s2") else "")
     if drive.get("drive") == "profile":
-        return "profile drive (time-optimal tracker of each setpoint)"
+        return f"profile drive (time-optimal tracker of each setpoint{amax})"
     b = drive.get("braking_mm_s2", 0.0)
     return (f"position-loop drive (Kp {drive['kp_per_s']:g}/s, velocity loop "
             f"{drive['kv_hz']:g} Hz, feed-forward, "
-            + (f"sqrt_controller braking {b:g} mm/s²)" if b else "linear loop)"))
+            + (f"sqrt_controller braking {b:g} mm/s²" if b else "linear loop") + f"{amax})")
 
 
 def drive_opts(drive: dict[str, Any]) -> str:
     """The command-line options that select `drive`."""
+    amax = f" --sim-amax {drive['a_max_mm_s2']:g}" if drive.get("a_max_mm_s2") else ""
     if drive.get("drive") == "profile":
-        return " --drive profile"
+        return " --drive profile" + amax
     b = drive.get("braking_mm_s2", 0.0)
     return (f" --drive position-loop --kp {drive['kp_per_s']:g} --kv-hz {drive['kv_hz']:g}"
-            + (f" --braking {b:g}" if b else ""))
+            + (f" --braking {b:g}" if b else "") + amax)
 
 
 def _physics_kw(drive: dict[str, Any] | None) -> dict[str, Any]:
@@ -906,12 +913,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--braking", type=float, default=0.0,
                     help="mm/s²: --drive position-loop with ArduPilot's sqrt_controller shaping "
                          "(0: the drive's plain linear loop)")
+    ap.add_argument("--sim-amax", type=float, default=0.0,
+                    help="mm/s²: the simulated drives' torque limit as an acceleration (the "
+                         "axis' a_max; 0: the simulator's 500), live and in the models; the "
+                         "daemon's limits.amax_mm_s2 stays as configured (400)")
     ap.add_argument("--jitter-ms", type=float, default=0.5,
                     help="with --model-step: the device turnaround's and compute's jitter")
     ap.add_argument("--turnaround-ms", type=float, default=0.5,
                     help="with --model-step: the device turnaround")
     args = ap.parse_args(argv)
-    drive = drive_spec(args.drive, args.kp, args.kv_hz, args.braking)
+    drive = drive_spec(args.drive, args.kp, args.kv_hz, args.braking, args.sim_amax)
     if args.model_step:
         print(step_model_markdown(args.jitter_ms * 1e-3, args.linear_drive_ms * 1e-3,
                                   args.lookahead_ff, args.turnaround_ms * 1e-3, drive=drive))
