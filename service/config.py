@@ -31,6 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from drivers.config import BusConfig, EncoderModuleConfig, StageControllerConfig
 from drivers.errors import ConfigError, ConfigErrors
+from drivers.profiles import stage_axes
 from service.columns import RecordingMode
 from service.features import FeaturesConfig
 
@@ -546,6 +547,16 @@ class DevicesConfig(BaseModel):
 LATCH_FIELDS = ("latch_mode", "latch")
 
 
+def _motion_block(st: Any) -> bool:
+    """The stage's setpoint and velocity fields are one contiguous block of its map (the
+    ds-stage motion block, registers 0-7): the feed-forward then goes out in the cycle's one
+    write with the setpoints (drivers.stage), at no extra transaction."""
+    rmap = st.register_map()
+    axes = stage_axes(rmap)
+    names = (*(f"setpoint_{a}" for a in axes), *(f"velocity_{a}" for a in axes))
+    return bool(axes) and all(n in rmap.fields for n in names) and len(rmap.blocks(names)) == 1
+
+
 class DaemonConfig(BaseModel):
     """The whole daemon config (TOML)."""
 
@@ -627,12 +638,17 @@ class DaemonConfig(BaseModel):
 
     def feed_forward_on(self, device: str) -> bool:
         """Stage `device` gets the velocity feed-forward: its `feed_forward` true, or "auto"
-        (the default) where the broadcast latch is on and its map has the velocity fields
-        (with the latch both stages take position and velocity at one instant; without it the
-        parallax grows with the arrival jitter of the setpoints, docs/PERFORMANCE.md §7)."""
+        (the default) where its map has the velocity fields as one write with the setpoints
+        (the ds-stage motion block, `_motion_block`: no extra transaction, on every layout), or
+        has the fields at all and the broadcast latch is on. Without the feed-forward a
+        position-loop drive lags its setpoint by v/Kp (1 mm at the limiter's 40 mm/s with a
+        factory Kp of 40/s: the shipped `limits.following_error_mm`), and a long move at full
+        speed tripped the following error (three RTU buses); docs/PERFORMANCE.md, issue 14,
+        sixth pass. Before, "auto" was on only with the latch (the arrival jitter of the
+        setpoints without it, §7, measured again there)."""
         st = self.devices.all_stages()[device]
         if st.feed_forward == "auto":
-            return self.latch_on and st.has_feed_forward_fields
+            return st.has_feed_forward_fields and (self.latch_on or _motion_block(st))
         return bool(st.feed_forward)
 
     @property
