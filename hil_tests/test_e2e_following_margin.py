@@ -57,7 +57,6 @@ def test_a_long_move_at_vmax_does_not_trip_the_shipped_following_error(
     with drive_simulator(tmp_path, layout) as sim, \
             daemon_on(sim, tmp_path / "d", layout=layout, rate_hz=RATE_HZ[layout], mode="point",
                       graceful=False) as rig:
-        assert rig.status()["loop"]["feed_forward"] is True  # the shipped "auto", this layout
         for ch in ("wheel_x", "wheel_y", "foot"):
             sim.control.set_operator("encoders", ch, HOLD)
         _at_rest(sim)
@@ -82,3 +81,4 @@ def test_a_long_move_at_vmax_does_not_trip_the_shipped_following_error(
         st = sim.control.state()["devices"]
         stages = tuple(st[d]["axes"][a]["pos_mm"] for d in ("left", "right") for a in "xy")
         assert abs(intersect_rays(stereo, *stages)[3]) <= 1.0  # one model point within 1 µm
+        assert rig.status()["loop"]["feed_forward"] is True  # the shipped "auto", this layout
