@@ -50,8 +50,9 @@ def test_status_is_the_latest_snapshot(bench: ApiBench) -> None:
     assert [d["name"] for d in st["devices"]] == ["encoders", "left_stage", "right_stage"]
     assert all(d["ok"] for d in st["devices"])
     assert st["loop"]["nominal_period_ms"] == pytest.approx(10.0)
-    # TCP, one bus per device: no broadcast latch, so no feed-forward ("auto")
-    assert (st["loop"]["broadcast_latch"], st["loop"]["feed_forward"]) == (False, False)
+    # TCP, one bus per device: no broadcast latch; the feed-forward ("auto") in the ds-stage
+    # motion block on every layout (issue 14, sixth pass)
+    assert (st["loop"]["broadcast_latch"], st["loop"]["feed_forward"]) == (False, True)
     assert (st["loop"]["latches"], st["loop"]["latch_errors"]) == (0, 0)
     # the stage positions are the simulator's
     sim = {dev: bench.sim.control.stage(dev)["axes"] for dev in ("left", "right")}

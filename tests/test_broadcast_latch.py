@@ -43,12 +43,13 @@ def _problems(data: dict[str, Any]) -> str:
     return str(ei.value)
 
 
-def test_latch_and_feed_forward_auto_are_off_on_the_default_tcp_config() -> None:
+def test_latch_auto_is_off_and_feed_forward_auto_on_on_the_default_tcp_config() -> None:
     d = tomllib.loads(default_config_path().read_text())
     cfg = parse_config(d)
     assert cfg.loop.broadcast_latch == "auto" and not cfg.latch_on and cfg.latch_bus == ""
     assert cfg.devices.left_stage is not None and cfg.devices.left_stage.feed_forward == "auto"
-    assert not cfg.feed_forward_on("left_stage") and not cfg.any_feed_forward
+    # the feed-forward goes in the ds-stage motion block on every layout (issue 14, sixth pass)
+    assert cfg.feed_forward_on("left_stage") and cfg.any_feed_forward
 
 
 def test_latch_on_one_shared_rtu_bus_is_accepted() -> None:
@@ -78,7 +79,8 @@ def test_auto_stays_off_where_the_latch_cannot_work_without_a_refusal() -> None:
     d["devices"]["left_stage"]["profile"] = "ds-axis"
     cfg = parse_config(d)
     assert not cfg.latch_on and cfg.latch_bus == ""
-    assert not cfg.feed_forward_on("left_stage") and not cfg.feed_forward_on("right_stage")
+    # no velocity fields on the ds-axis stage; the ds-stage one has its motion block
+    assert not cfg.feed_forward_on("left_stage") and cfg.feed_forward_on("right_stage")
     # the stages on two RTU buses
     d = _shared_rtu()
     del d["loop"]["broadcast_latch"]
@@ -91,8 +93,9 @@ def test_false_and_true_force_the_latch_and_the_feed_forward() -> None:
     d = _shared_rtu()
     d["loop"]["broadcast_latch"] = False
     cfg = parse_config(d)
-    assert not cfg.latch_on and not cfg.any_feed_forward  # ff auto follows the latch
+    assert not cfg.latch_on and cfg.any_feed_forward  # ff auto: the motion block, latch or not
     d["devices"]["left_stage"]["feed_forward"] = True
+    d["devices"]["right_stage"]["feed_forward"] = False
     cfg = parse_config(d)
     assert cfg.feed_forward_on("left_stage") and not cfg.feed_forward_on("right_stage")
     d = _shared_rtu()  # latch true, feed-forward forced off
@@ -113,7 +116,9 @@ def test_the_instrument_gets_the_resolved_latch_and_feed_forward() -> None:
     d["loop"]["broadcast_latch"] = False
     inst = DriverInstrument(parse_config(d))
     assert inst.latch_bus is None
-    assert not any(a.stage.latch or a.stage.feed_forward for a in inst.stage_devices.values())
+    stages = [a.stage for a in inst.stage_devices.values()]
+    assert not any(st.latch for st in stages)
+    assert all(st.feed_forward and st.motion_block for st in stages)  # one write, no latch
 
 
 def test_latch_refused_on_tcp() -> None:

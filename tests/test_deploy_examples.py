@@ -25,6 +25,8 @@ VALID = {
     "rtu-cia402-drives.toml": "buses: rs485 (rtu); loop period 100.00 ms",
     "rtu-iai-drives.toml": "buses: rs485 (rtu); loop period 66.67 ms",
 }
+#: the templates whose two stages are ds-stage controllers (the velocity feed-forward fields)
+DS_STAGE = ("tcp.toml", "rtu-shared.toml", "rtu-three-buses.toml")
 
 
 def check_config(path: Path) -> subprocess.CompletedProcess[str]:
@@ -50,10 +52,13 @@ def test_template_passes_check_config(tmp_path: Path, name: str) -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "OK" in proc.stdout and VALID[name] in proc.stdout
     assert "API on 127.0.0.1:8000" in proc.stdout
-    # loop.broadcast_latch / devices.*.feed_forward = "auto": on only on the one shared bus
-    # of two ds-stage controllers
-    synced = "broadcast latch on rs485; feed-forward: left_stage, right_stage; "
-    assert (synced in proc.stdout) == (name == "rtu-shared.toml"), proc.stdout
+    # loop.broadcast_latch = "auto": on only on the one shared bus of two ds-stage
+    # controllers; devices.*.feed_forward = "auto": on wherever the stages are ds-stage
+    # controllers (the motion block: one write), on every layout (issue 14, sixth pass)
+    latched = "broadcast latch on rs485; "
+    assert (latched in proc.stdout) == (name == "rtu-shared.toml"), proc.stdout
+    ff = "feed-forward: left_stage, right_stage; "
+    assert (ff in proc.stdout) == (name in DS_STAGE), proc.stdout
 
 
 def test_cia402_example_warns_once_per_drive_that_kinco_has_no_comm_watchdog(

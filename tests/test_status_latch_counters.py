@@ -109,5 +109,6 @@ def test_status_without_the_latch(run: Any) -> None:
     inst = LatchingFake()
     ctl = run(inst, broadcast_latch=False)
     loop = _wait(ctl, lambda lp: lp["cycles"] > 0, "loop statistics")
-    assert loop["broadcast_latch"] is False and loop["feed_forward"] is False
+    # the feed-forward ("auto") goes in the ds-stage motion block, latch or not (sixth pass)
+    assert loop["broadcast_latch"] is False and loop["feed_forward"] is True
     assert loop["latches"] == 0 and loop["latch_errors"] == 0 and inst.calls == 0
