@@ -3,16 +3,14 @@
 The real daemon on the simulator (its ds-stage drives: the position loop, Kp 40/s, the torque
 limit 500 mm/s²) with the SHIPPED limits (`limits.following_error_mm` 1.0, `following_error_ms`
 200, vmax 40 mm/s) and the shipped feed-forward default, on TCP, three RTU buses and one shared
-RTU bus: the wheels turned fast enough that the limiter runs at vmax for more than a second.
-Without the velocity feed-forward such a drive lags its setpoint by v/Kp = 1 mm at 40 mm/s;
-before the sixth pass (feed-forward "auto" only with the broadcast latch) that tripped the
-following error on three RTU buses. Now the stages get the feed-forward on every layout, it
-does not trip, and at rest both stages are on one model point within 1 µm (static accuracy).
-
-Not covered, and known to trip (docs/PERFORMANCE.md, issue 14, sixth pass): a jump of the
-target travelled by the coordinated limiter at vmax on an RTU bus (the drives get no
-feed-forward during a limited move toward a still target; `SetpointPlanner.lookahead_ff`
-would give them one, off by default because it made the 60 mm step's parallax worse live).
+RTU bus: the wheels turned fast enough that the limiter runs at vmax for more than a second,
+then a 60 mm jump of wheel_x (the coordinated limiter travels it at vmax). Without the
+velocity feed-forward such a drive lags its setpoint by v/Kp = 1 mm at 40 mm/s, at the bound:
+before the supervisor allowed each axis its setpoint's own step on top of the bound (main
+ca41408) and the feed-forward went on every layout (the sixth pass), the fast wheels tripped
+the following error on three RTU buses and the jump on every RTU layout. Neither trips, the
+stages get the feed-forward on every layout ("auto"), and at rest both stages are on one
+model point within 1 µm (static accuracy).
 
 No timing is asserted: the waits only give the motions their time; what is checked is the
 daemon's state and the stages' positions at rest.
@@ -36,6 +34,7 @@ pytestmark = pytest.mark.hil
 RATE_HZ = {"tcp": 250.0, "rtu-three": 100.0, "rtu-shared": 100.0}
 #: 60 mm/s of image on wheel_x (1 µm per count): the limiter's 40 mm/s on the fastest axis
 FAST_COUNTS_S = 60000.0
+JUMP_COUNTS = 60000  # 60 mm of image
 
 
 def _at_rest(sim, timeout_s: float = 30.0) -> None:  # type: ignore[no-untyped-def]
@@ -54,7 +53,7 @@ def _running(rig, what: str) -> None:  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.parametrize("layout", ["tcp", "rtu-three", "rtu-shared"])
-def test_the_fast_wheels_at_vmax_do_not_trip_the_shipped_following_error(
+def test_a_long_move_at_vmax_does_not_trip_the_shipped_following_error(
         tmp_path: Path, layout: str) -> None:
     stereo = OrientationModel.model_validate_json(DEMO_ORIENTATION.read_text()).to_solver()
     with drive_simulator(tmp_path, layout) as sim, \
@@ -74,6 +73,12 @@ def test_the_fast_wheels_at_vmax_do_not_trip_the_shipped_following_error(
         assert fastest > 30.0  # the move was at (near) vmax, not a slow one
         _at_rest(sim)
         _running(rig, "after the fast wheels")
+        # a 60 mm jump of the target: the coordinated limiter travels it at vmax
+        now = int(sim.control.device("encoders")["channels"]["wheel_x"]["counts"])
+        sim.control.set_counts("encoders", "wheel_x", now - JUMP_COUNTS)
+        time.sleep(0.5)
+        _at_rest(sim)
+        _running(rig, "the 60 mm jump")
         time.sleep(0.3)
         st = sim.control.state()["devices"]
         stages = tuple(st[d]["axes"][a]["pos_mm"] for d in ("left", "right") for a in "xy")
