@@ -21,7 +21,7 @@ RTU buses at 115200, TCP one bus per device at 250 Hz) and per setting of `loop.
 On the shared RTU bus also with the broadcast latch forced (`loop.broadcast_latch = true`;
 variants latch and latch_ff, the config refuses it on the other layouts). Variant default: the
 shipped defaults, nothing forced (`broadcast_latch` and `feed_forward` "auto": latch + feed-
-forward on the shared bus, time alignment alone elsewhere).
+forward on the shared bus, time alignment + feed-forward elsewhere, issue 14 sixth pass).
 
     .venv/bin/python -m bench.dynamic [--quick] [--layouts rtu-shared,rtu-three,tcp]
                                       [--variants off,align,on,latch,latch_ff,default]
@@ -255,7 +255,8 @@ LATCH_VARIANTS: dict[str, tuple[bool, bool]] = {"latch": (True, False),
                                                 "latch_ff": (True, True)}
 LATCH_LAYOUTS = ("rtu-shared",)
 #: The shipped defaults, nothing forced: `loop.broadcast_latch` and `devices.*.feed_forward`
-#: "auto" (on the shared RTU bus: latch + feed-forward; elsewhere: time alignment alone).
+#: "auto" (on the shared RTU bus: latch + feed-forward; elsewhere: time alignment +
+#: feed-forward, the ds-stage motion block; before the sixth pass time alignment alone).
 DEFAULT_VARIANT = "default"
 VARIANT_NAMES[DEFAULT_VARIANT] = "the shipped defaults (auto)"
 ALL_VARIANTS = (*VARIANTS, *LATCH_VARIANTS, DEFAULT_VARIANT)
@@ -453,7 +454,7 @@ def markdown(res: dict[str, Any], heading: bool = False) -> str:
         "instant) and latch_ff (latch and feed-forward); the write skew column is the time "
         "between the two setpoint writes, not when they take effect (with the latch: at once); "
         "default: the shipped defaults (`broadcast_latch` and `feed_forward` \"auto\": "
-        "latch + feed-forward on the shared bus, time alignment alone elsewhere)."
+        "latch + feed-forward on the shared bus, time alignment + feed-forward elsewhere)."
         "", ""]
     keys = [k for k in res.get("variants", ("off", "on")) if k in VARIANT_NAMES]
     arrow = " → ".join(keys)
@@ -791,7 +792,8 @@ def step_model_markdown(jitter_s: float = 0.0005, linear_drive_s: float = 0.0,
                         drive: dict[str, Any] | None = None) -> str:
     """The closed-loop model's 60 mm step rows: every layout, the variants off / align / on
     and the shipped defaults (`default`: on one shared RTU bus latch + feed-forward, elsewhere
-    align); `linear_drive_s` > 0 the experiment's linear drive instead of the simulator's."""
+    feed-forward, "on"); `linear_drive_s` > 0 the experiment's linear drive instead of the
+    simulator's."""
     keys = (*VARIANTS, DEFAULT_VARIANT)
     what = (f"a linear position loop (time constant {linear_drive_s * 1e3:g} ms) + "
             "feed-forward (an experiment, not the simulator's model)" if linear_drive_s
@@ -811,7 +813,9 @@ def step_model_markdown(jitter_s: float = 0.0005, linear_drive_s: float = 0.0,
         rows = []
         for k in keys:
             latch = k == DEFAULT_VARIANT and layout in LATCH_LAYOUTS
-            var = ("on" if latch else "align") if k == DEFAULT_VARIANT else k
+            # the shipped "auto": the feed-forward on every layout (the motion block), the
+            # latch on the shared bus
+            var = "on" if k == DEFAULT_VARIANT else k
             rows.append(closed_loop_row(layout, 1.0, var, jitter_s=jitter_s, step_mm=STEP_MM,
                                         seconds=3.5, latch=latch, turnaround_s=turnaround_s,
                                         linear_drive_s=linear_drive_s,

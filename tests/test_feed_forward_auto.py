@@ -32,7 +32,7 @@ def _rtu(shared: bool) -> dict[str, Any]:
 
 def _on(d: dict[str, Any]) -> tuple[bool, ...]:
     cfg = parse_config(d)
-    return tuple(cfg.feed_forward_on(n) for n in STAGES) + (cfg.any_feed_forward,)
+    return (*(cfg.feed_forward_on(n) for n in STAGES), cfg.any_feed_forward)
 
 
 def test_auto_is_on_on_every_layout_of_ds_stage_controllers() -> None:
