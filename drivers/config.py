@@ -212,8 +212,9 @@ class StageControllerConfig(BaseModel):
     #: velocity feed-forward (the profile's `velocity_<axis>` fields, issue 14): the loop writes
     #: the mark's velocity with the setpoints (in the same write where the fields are contiguous
     #: with them, the ds-stage motion block; else one more FC16 first). "auto" (the default):
-    #: on where the broadcast latch is on (`DaemonConfig.feed_forward_on`) and the map has the
-    #: fields; true: on (refused without the fields); false: off
+    #: on where the fields are that motion block, on every layout, or with the broadcast latch
+    #: where the map has them at all (`DaemonConfig.feed_forward_on`); true: on (refused
+    #: without the fields); false: off
     feed_forward: bool | Literal["auto"] = "auto"
 
     _override_types = model_validator(mode="before")(_check_override_types)

@@ -642,10 +642,10 @@ class DaemonConfig(BaseModel):
         (the ds-stage motion block, `_motion_block`: no extra transaction, on every layout), or
         has the fields at all and the broadcast latch is on. Without the feed-forward a
         position-loop drive lags its setpoint by v/Kp (1 mm at the limiter's 40 mm/s with a
-        factory Kp of 40/s: the shipped `limits.following_error_mm`), and a long move at full
-        speed tripped the following error (three RTU buses); docs/PERFORMANCE.md, issue 14,
-        sixth pass. Before, "auto" was on only with the latch (the arrival jitter of the
-        setpoints without it, §7, measured again there)."""
+        factory Kp of 40/s: the shipped `limits.following_error_mm`; fast wheels at vmax
+        tripped it on three RTU buses before the supervisor allowed the setpoint's own step);
+        docs/PERFORMANCE.md, issue 14, sixth pass. Before, "auto" was on only with the latch
+        (the arrival jitter of the setpoints without it, §7, measured again there)."""
         st = self.devices.all_stages()[device]
         if st.feed_forward == "auto":
             return st.has_feed_forward_fields and (self.latch_on or _motion_block(st))
