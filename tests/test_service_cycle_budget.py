@@ -5,6 +5,7 @@ sharing an RTU bus get consecutive slots (a silent one cannot starve the STOP of
 from __future__ import annotations
 
 import asyncio
+import inspect
 import math
 import time
 import tomllib
@@ -82,14 +83,15 @@ class _Silent:
         self.mute = False
         self.calls: list[tuple[float, float | None]] = []
 
-    async def __call__(self, *args: Any) -> Any:
-        deadline = args[-1]
+    async def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        # the deadline by name: a stage exchange has the feed-forward velocity after it
+        deadline = inspect.signature(self.call).bind(*args, **kwargs).arguments["deadline_s"]
         now = time.monotonic()
         self.calls.append((now, deadline))
         if self.mute:
             await asyncio.sleep(deadline - now if deadline is not None else NO_DEADLINE_WAIT_S)
             raise ModbusTimeout("no reply (fake)", device=self.name, bus="fake")
-        return await self.call(*args)
+        return await self.call(*args, **kwargs)
 
 
 async def _until(pred: Callable[[], bool], what: str) -> None:
