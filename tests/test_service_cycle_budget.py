@@ -5,11 +5,12 @@ sharing an RTU bus get consecutive slots (a silent one cannot starve the STOP of
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import inspect
 import math
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
@@ -103,6 +104,23 @@ async def _until(pred: Callable[[], bool], what: str) -> None:
     raise AssertionError(f"timed out waiting for: {what}")
 
 
+@contextlib.asynccontextmanager
+async def _running(cfg: Any, inst: FakeInstrument, stereo: Any, tmp_path: Path
+                   ) -> AsyncIterator[Controller]:
+    """A controller on `inst`, started and running (auto_enable); stopped on exit."""
+    store = PointStore(tmp_path / "s.sqlite")
+    ctl = Controller(cfg, inst, store, stereo=stereo)
+    ctl.start()
+    try:
+        assert await asyncio.to_thread(ctl.wait_ready, TIMEOUT_S)
+        await _until(lambda: ctl.snapshot().state == "running", "running")
+        yield ctl
+    finally:
+        ctl.request_stop()
+        await asyncio.to_thread(ctl.join, TIMEOUT_S)
+        store.close()
+
+
 async def test_a_silent_device_costs_the_budget_and_the_stages_still_get_stop(
         tmp_path: Path) -> None:
     stereo = OrientationModel.model_validate(orientation_doc()).to_solver()
@@ -117,12 +135,7 @@ async def test_a_silent_device_costs_the_budget_and_the_stages_still_get_stop(
     d["loop"].update({"rate_hz": 200.0, "initial_mode": "point", "auto_enable": True,
                       "cycle_budget_s": 0.03})
     cfg = parse_config(d)
-    store = PointStore(tmp_path / "s.sqlite")
-    ctl = Controller(cfg, inst, store, stereo=stereo)
-    ctl.start()
-    try:
-        assert await asyncio.to_thread(ctl.wait_ready, TIMEOUT_S)
-        await _until(lambda: ctl.snapshot().state == "running", "running")
+    async with _running(cfg, inst, stereo, tmp_path) as ctl:
         n_right, n_enc, n_left = len(inst.right.writes), len(enc.calls), len(left.calls)
         enc.mute = True
         await _until(lambda: ctl.snapshot().state == "fault", "lost contact latched")
@@ -143,10 +156,6 @@ async def test_a_silent_device_costs_the_budget_and_the_stages_still_get_stop(
         calls = enc.calls[n_enc:] + left.calls[n_left:]
         assert len(calls) > 4 and all(dl is not None for _, dl in calls), calls
         assert all(dl - t <= 0.03 for t, dl in calls)  # type: ignore[operator]
-    finally:
-        ctl.request_stop()
-        await asyncio.to_thread(ctl.join, TIMEOUT_S)
-        store.close()
 
 
 async def test_on_a_shared_bus_the_encoder_slot_starts_when_the_stage_exchanges_are_in(
@@ -178,12 +187,7 @@ async def test_on_a_shared_bus_the_encoder_slot_starts_when_the_stage_exchanges_
     cfg = parse_config(d)
     slot_s = cfg.deadline_offsets_s()["encoders"]
     assert slot_s == pytest.approx(0.03)
-    store = PointStore(tmp_path / "s.sqlite")
-    ctl = Controller(cfg, inst, store, stereo=stereo)
-    ctl.start()
-    try:
-        assert await asyncio.to_thread(ctl.wait_ready, TIMEOUT_S)
-        await _until(lambda: ctl.snapshot().state == "running", "running")
+    async with _running(cfg, inst, stereo, tmp_path) as ctl:
         n_enc = len(enc.calls)
         await _until(lambda: len(enc.calls) > n_enc + 20, "20 more cycles")
         calls, done = enc.calls[n_enc:], list(stage_done)
@@ -199,7 +203,3 @@ async def test_on_a_shared_bus_the_encoder_slot_starts_when_the_stage_exchanges_
         assert ctl.snapshot().state == "running"
         enc_dev = next(x for x in ctl.snapshot().devices if x.name == "encoders")
         assert enc_dev.missed == 0
-    finally:
-        ctl.request_stop()
-        await asyncio.to_thread(ctl.join, TIMEOUT_S)
-        store.close()
