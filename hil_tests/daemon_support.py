@@ -44,6 +44,23 @@ class DaemonError(RuntimeError):
     """The daemon did not start, or answered with an unexpected status."""
 
 
+def _axes_text(st: dict[str, Any]) -> str:
+    """The last status' commanded, target and actual per axis, at full float precision (repr),
+    with commanded - target and actual - commanded in um: which of at_rest's two conditions
+    failed (setpoints short of the target, or the stage not within tolerance of them)."""
+    c, t, a = (st.get(k) or {} for k in ("commanded", "target", "actual"))
+    parts = []
+    for k in c.keys() | t.keys() | a.keys():
+        ck, tk, ak = c.get(k), t.get(k), a.get(k)
+        text = f"{k}: commanded={ck!r} target={tk!r} actual={ak!r}"
+        if isinstance(ck, (int, float)) and isinstance(tk, (int, float)):
+            text += f" c-t={(ck - tk) * 1000.0:.6g}um"
+        if isinstance(ck, (int, float)) and isinstance(ak, (int, float)):
+            text += f" a-c={(ak - ck) * 1000.0:.6g}um"
+        parts.append(text)
+    return "axes={" + "; ".join(sorted(parts)) + "}"
+
+
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(base)
     for k, v in extra.items():
@@ -135,7 +152,8 @@ class DaemonProcess:
         raise AssertionError(f"timed out waiting for {what}; last status: "
                              f"state={last.get('state')} mode={last.get('mode')} "
                              f"fault={last.get('fault')!r} solver_error="
-                             f"{last.get('solver_error')!r}; loop={last.get('loop')!r}\n"
+                             f"{last.get('solver_error')!r}; loop={last.get('loop')!r}; "
+                             f"{_axes_text(last)}\n"
                              f"daemon log (tail):\n{self.log()[-2000:]}")
 
     def terminate(self, timeout_s: float = 20.0) -> int:
