@@ -58,7 +58,13 @@ def _axes_text(st: dict[str, Any]) -> str:
         if isinstance(ck, (int, float)) and isinstance(ak, (int, float)):
             text += f" a-c={(ak - ck) * 1000.0:.6g}um"
         parts.append(text)
-    return "axes={" + "; ".join(sorted(parts)) + "}"
+    devs = ", ".join(
+        f"{d.get('name')}: ok={d.get('ok')} errors={d.get('errors')} "
+        f"status=0x{int(d.get('status_x') or 0):04x}/0x{int(d.get('status_y') or 0):04x} "
+        f"alarm={d.get('alarm_code')}"
+        for d in st.get("devices") or () if isinstance(d, dict))
+    return ("axes={" + "; ".join(sorted(parts)) + f"}}; enabled={st.get('enabled')!r}; "
+            f"devices={{{devs}}}")
 
 
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:

@@ -100,9 +100,32 @@ def sim_stages(sim: SimProcess) -> np.ndarray:
                      s["right"]["axes"]["x"]["pos_mm"], s["right"]["axes"]["y"]["pos_mm"]])
 
 
+def sim_axes(sim: SimProcess) -> str:
+    """Each simulated stage axis' setpoint, feed-forward, position, velocity (full precision)."""
+    try:
+        devs = sim.control.state()["devices"]
+    except Exception as e:  # a diagnostic must not hide the failure it explains
+        return f"(no state: {e!r})"
+    out = []
+    for n in ("left", "right"):
+        dev = devs[n]
+        out.append(f"{n}: " + " ".join(f"{k}={dev.get(k)!r}" for k in SIM_DEVICE_KEYS))
+        out += [f"{n}.{a}: " + " ".join(f"{k}={ax.get(k)!r}" for k in SIM_AXIS_KEYS)
+                for a, ax in dev["axes"].items()]
+    return "; ".join(out)
+
+
+SIM_DEVICE_KEYS = ("enabled", "control", "alarm_code", "latch_mode", "latches", "stale_latches")
+SIM_AXIS_KEYS = ("setpoint_mm", "pending_mm", "ff_mm_s", "pos_mm", "vel_mm_s", "moving",
+                 "status")
+
+
 def settle(sim: SimProcess, d: DaemonProcess, what: str) -> np.ndarray:
     """Wait until the setpoints reached their target and the simulated stages stopped."""
-    d.wait_status(at_rest, f"at rest ({what})")
+    try:
+        d.wait_status(at_rest, f"at rest ({what})")
+    except AssertionError as e:  # the simulator's side too: setpoint, feed-forward, motion
+        raise AssertionError(f"{e}\nsimulator axes: {sim_axes(sim)}") from None
     sim.control.wait_until(
         lambda s: all(not s["devices"][n]["axes"][a]["moving"]
                       for n in ("left", "right") for a in ("x", "y")), 30.0, "stages stopped")
