@@ -4,10 +4,12 @@ The daemon runs the REST API in a process of its own (`api.process = "separate"`
 so a request flood cannot take the interpreter lock from the control loop (docs/PERFORMANCE.md,
 measure 5). Two socket pairs carry pickled messages (multiprocessing.connection framing):
 
-- the *snapshot* link, request/response, pulled by the API: `("snap", seq)` is answered with
-  `(snapshot or None, running, orientation_id)`; None when the loop has published nothing newer
-  than `seq`. The control process pickles each snapshot at most once, and only when asked, so an
-  idle API costs the loop nothing and a busy one at most one pickle per cycle;
+- the *snapshot* link, request/response, pulled by the API: `("snap", seq, tag)` is answered
+  with `(tag, snapshot or None, running, orientation_id)`; None when the loop has published
+  nothing newer than `seq`; the tag pairs an answer with its request (one that came after its
+  request timed out is skipped). The control process pickles each snapshot at most once, and
+  only when asked, so an idle API costs the loop nothing and a busy one at most one pickle per
+  cycle;
 - the *command* link, asynchronous: `(req_id, "submit", cmd)` / `(req_id, "orientation", doc)`
   is answered with `(req_id, "ok", CommandResult)`, `(req_id, "rejected", (reason, status))` or
   `(req_id, "error", text)`. The control process applies commands exactly as for the in-process
@@ -72,27 +74,27 @@ class LinkServer:
         for c in (self._snap, self._cmd):
             shutdown(c)
 
-    def _snapshot_reply(self, have_seq: int) -> bytes:
+    def _snapshot_reply(self, have_seq: int, tag: int) -> bytes:
         s: Snapshot = self._ctl.snapshot()
         running = bool(self._ctl.running)
         oid = self._ctl.orientation_id
         if s.seq == have_seq:
-            return pickle.dumps((None, running, oid), pickle.HIGHEST_PROTOCOL)
+            return pickle.dumps((tag, None, running, oid), pickle.HIGHEST_PROTOCOL)
         key, data = self._pickled
         if key != s.seq:  # seq grows with every publication (an id() could be reused)
             data = pickle.dumps(s, pickle.HIGHEST_PROTOCOL)
             self._pickled = (s.seq, data)
         # the snapshot's own pickle is embedded as bytes, so it is built once per snapshot
-        return pickle.dumps((data, running, oid), pickle.HIGHEST_PROTOCOL)
+        return pickle.dumps((tag, data, running, oid), pickle.HIGHEST_PROTOCOL)
 
     def _serve_snapshots(self) -> None:
         try:
             while True:
                 req = self._snap.recv()
-                if not (isinstance(req, tuple) and len(req) == 2 and req[0] == "snap"):
+                if not (isinstance(req, tuple) and len(req) == 3 and req[0] == "snap"):
                     log.error("snapshot link: unexpected request %r", req)
                     continue
-                self._snap.send_bytes(self._snapshot_reply(int(req[1])))
+                self._snap.send_bytes(self._snapshot_reply(int(req[1]), int(req[2])))
         except (EOFError, OSError):
             pass
         finally:
@@ -164,6 +166,7 @@ class RemoteController:
         self._orientation_id: int | None = None
         self._link_up = True
         self._ids = itertools.count(1)
+        self._snap_tags = itertools.count(1)  # snapshot requests (answers echo them)
         self._pending: dict[int, tuple[asyncio.AbstractEventLoop, asyncio.Future[Any]]] = {}
         self._pending_lock = threading.Lock()
         self.on_link_closed: Callable[[], None] | None = None
@@ -194,15 +197,25 @@ class RemoteController:
         return snap, self._running
 
     def _fetch(self, now: float) -> None:
+        """One snapshot round trip. Every request carries a tag the answer echoes: an answer
+        that came after its request had timed out is still in the pipe at the next request,
+        and is skipped (read as this one's, every later answer would be one request behind:
+        after an idle hour, an hour old)."""
         have = -1 if self._snapshot is None else self._snapshot.seq
+        tag = next(self._snap_tags)
         try:
-            self._snap.send(("snap", have))
-            if not self._snap.poll(SNAPSHOT_TIMEOUT_S):
-                log.error("the control process did not answer a snapshot request in %.1f s",
-                          SNAPSHOT_TIMEOUT_S)
-                self._running = False
-                return
-            data, running, oid = pickle.loads(self._snap.recv_bytes())
+            self._snap.send(("snap", have, tag))
+            end = time.monotonic() + SNAPSHOT_TIMEOUT_S
+            while True:
+                if not self._snap.poll(max(end - time.monotonic(), 0.0)):
+                    log.error("the control process did not answer a snapshot request in "
+                              "%.1f s", SNAPSHOT_TIMEOUT_S)
+                    self._running = False
+                    return
+                got, data, running, oid = pickle.loads(self._snap.recv_bytes())
+                if got == tag:
+                    break
+                log.info("skipped a late snapshot answer (request %d, now %d)", got, tag)
         except (EOFError, OSError):
             self._link_closed()
             return

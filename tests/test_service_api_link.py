@@ -193,3 +193,46 @@ def test_closed_link_rejects_commands_with_503(link: _Link) -> None:
     asyncio.run(run())
     assert link.remote.running is False
     assert link.remote.snapshot() is before  # the last snapshot stays readable
+
+
+def test_an_answer_after_its_request_timed_out_is_not_taken_for_the_next(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The control process answers one snapshot request only after the API gave up on it (a
+    stalled loop): that late answer sits in the pipe when the next request goes out. The next
+    fetch skips it and returns the snapshot current at its own request, not the stale one."""
+    import service.api_link as api_link
+
+    monkeypatch.setattr(api_link, "SNAPSHOT_TIMEOUT_S", 0.2)
+    ctl = _Ctl()
+    gate = threading.Event()
+    real = ctl.snapshot
+    calls = [0]
+
+    def slow_first() -> Snapshot:
+        calls[0] += 1
+        if calls[0] == 1:
+            stale = real()  # the snapshot of the request's time, answered late
+            assert gate.wait(10.0)  # held until the API side has timed out
+            return stale
+        return real()
+
+    ctl.snapshot = slow_first  # type: ignore[method-assign]
+    loop = asyncio.new_event_loop()
+    snap_srv, snap_cli = _pair()
+    cmd_srv, cmd_cli = _pair()
+    server = LinkServer(ctl, snap_srv, cmd_srv, loop)
+    server.start()
+    remote = RemoteController(_Cfg(), snap_cli, cmd_cli, points=None, max_age_s=0.0)
+    try:
+        with pytest.raises(CommandRejected, match="does not answer"):
+            remote.snapshot()  # timed out: nothing fetched yet
+        ctl.snap = replace(ctl.snap, seq=9, state="running")
+        gate.set()  # the late answer (seq 1, "disabled") is now written
+        s = remote.snapshot()
+        assert (s.seq, s.state) == (9, "running")
+        ctl.snap = replace(ctl.snap, seq=10, state="fault")
+        assert remote.snapshot().seq == 10  # and the next one is current too, not one behind
+    finally:
+        gate.set()
+        server.close()
+        loop.close()
