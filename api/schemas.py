@@ -145,6 +145,10 @@ class LoopStatsOut(BaseModel):
     latch_errors: int = Field(default=0, description="Broadcast latches that failed since "
                               "start (counted, not a fault: the stages keep their last "
                               "setpoints, their comm watchdog stops them if it lasts)")
+    latches_held: int = Field(default=0, description="Broadcast latches held back since start "
+                              "because they would have come too late for a limited move's "
+                              "setpoints (the stages kept following the last latched ones; "
+                              "never two in a row)")
     feed_forward: bool = Field(default=False, description="Any stage gets the velocity "
                                "feed-forward (devices.*.feed_forward as resolved)")
 
@@ -186,7 +190,8 @@ _STATUS_EXAMPLE: dict[str, Any] = {
              "period_p99_ms": 4.3, "period_max_ms": 5.1, "busy_p99_ms": 1.2, "overruns": 0,
              "consecutive_overruns": 0, "solver_errors": 0, "limit_clips": 0,
              "longest_period_ms": 9.8, "max_period_ms": 150.0, "comm_loss_trip_ms": 100.0,
-             "broadcast_latch": False, "latches": 0, "latch_errors": 0, "feed_forward": False},
+             "broadcast_latch": False, "latches": 0, "latch_errors": 0, "latches_held": 0,
+             "feed_forward": False},
     "recording": {"mode": "single", "active": False, "interval_s": 1.0, "distance_m": 1.0,
                   "label": "", "code": "", "points_committed": 12, "last_point_id": 12},
     "enabled": True}

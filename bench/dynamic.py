@@ -264,7 +264,9 @@ ALL_VARIANTS = (*VARIANTS, *LATCH_VARIANTS, DEFAULT_VARIANT)
 
 def run_daemon(sim: SimProcess, directory: Path, layout: str, time_align: bool, quick: bool,
                smoke: bool = False, feed_forward: bool | None = False,
-               latch: bool | None = False) -> dict[str, Any]:
+               latch: bool | None = False,
+               loop_extra: dict[str, Any] | None = None,
+               dump: Path | None = None) -> dict[str, Any]:
     """One daemon on `sim` with `loop.time_align`: every motion of the table, measured
     (`smoke`: 5 mm/s only, 0.5 s, for `bench.all --quick`). `feed_forward` / `latch` None:
     the key left out (the config's default, "auto")."""
@@ -277,7 +279,7 @@ def run_daemon(sim: SimProcess, directory: Path, layout: str, time_align: bool, 
     # 1 mm, and that trip would end the run rather than measure it
     update: dict[str, Any] = {
         "loop": {"time_align": time_align} | (
-            {} if latch is None else {"broadcast_latch": latch}),
+            {} if latch is None else {"broadcast_latch": latch}) | (loop_extra or {}),
         "limits": {"following_error_mm": 5.0},
         "gear": {"image_mm_per_count": {"wheel_x": IMAGE_MM_PER_COUNT,
                                         "wheel_y": IMAGE_MM_PER_COUNT},
@@ -349,7 +351,12 @@ def run_daemon(sim: SimProcess, directory: Path, layout: str, time_align: bool, 
         t1 = _sim_now(sim)
         travel = abs(sim.control.stage("left")["axes"]["x"]["pos_mm"] - x_before)
         refused = str(rig.status().get("solver_error", ""))
-        step = summarise(_window(sim, t0, t1), lag=False) | {
+        win = _window(sim, t0, t1)
+        if dump is not None:  # the step's samples and writes, for a closer look
+            dump.write_text(json.dumps({"probe": win, "t0_s": t0, "t1_s": t1,
+                                        "writes": [w for w in sim.control.writes(since=seq0)
+                                                   if t0 <= w["t_s"] <= t1]}))
+        step = summarise(win, lag=False) | {
             "duration_s": t1 - t0, "travel_mm": travel, "at_rest": rest} | _state(rig)
         if travel < 0.9 * STEP_MM and step["state"] == "running":
             # void: the stages did not go (the daemon's refusal named, if it refused)
@@ -393,7 +400,9 @@ def _daemon_row(rig: Any) -> dict[str, Any]:
 
 def run(layouts: Sequence[str] = LAYOUTS, quick: bool = False, smoke: bool = False,
         variants: Sequence[str] | None = None,
-        drive: dict[str, Any] | None = None) -> dict[str, Any]:
+        drive: dict[str, Any] | None = None,
+        loop_extra: dict[str, Any] | None = None,
+        dump_dir: Path | None = None) -> dict[str, Any]:
     """Every layout, each variant (`VARIANTS`; default all, `smoke`: off and on) in turn, one
     simulator per layout, its stages on the drive model `drive` (default `DEFAULT_DRIVE`)."""
     if variants is None:
@@ -410,7 +419,9 @@ def run(layouts: Sequence[str] = LAYOUTS, quick: bool = False, smoke: bool = Fal
                 for key in variants:
                     if key == DEFAULT_VARIANT:
                         res[key] = run_daemon(sim, d / key, layout, True, quick, smoke,
-                                              feed_forward=None, latch=None)
+                                              feed_forward=None, latch=None,
+                                              loop_extra=loop_extra,
+                                              dump=_dump_path(dump_dir, layout, key))
                         print(f"# {layout} {VARIANT_NAMES[key]}: done", file=sys.stderr,
                               flush=True)
                         continue
@@ -419,11 +430,20 @@ def run(layouts: Sequence[str] = LAYOUTS, quick: bool = False, smoke: bool = Fal
                         continue  # refused by the config there (TCP, several buses)
                     ta, ff = (LATCH_VARIANTS if latch else VARIANTS)[key]
                     res[key] = run_daemon(sim, d / key, layout, ta, quick, smoke,
-                                          feed_forward=ff, latch=latch)
+                                          feed_forward=ff, latch=latch,
+                                          loop_extra=loop_extra,
+                                          dump=_dump_path(dump_dir, layout, key))
                     print(f"# {layout} {VARIANT_NAMES[key]}: done", file=sys.stderr,
                           flush=True)
             out["layouts"][layout] = res
     return out
+
+
+def _dump_path(dump_dir: Path | None, layout: str, variant: str) -> Path | None:
+    if dump_dir is None:
+        return None
+    dump_dir.mkdir(parents=True, exist_ok=True)
+    return dump_dir / f"step-{layout}-{variant}.json"
 
 
 def _f(v: float) -> str:
@@ -592,6 +612,9 @@ FRAMES = {"enc": (8, 19), "fc23": (19, 19), "fc16v": (17, 8),
           "fc23ff": (27, 19), "latch": (11, 0)}
 
 
+_DBG: list | None = None
+
+
 def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float = 3.0,
                     seed: int = 1, jitter_s: float = 0.0005, turnaround_s: float = 0.0005,
                     step_mm: float = 0.0, latch: bool = False, linear_drive_s: float = 0.0,
@@ -654,6 +677,7 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
     first = True
     planner = SetpointPlanner(limits, aligner)
     planner.lookahead_ff = lookahead_ff
+    planner.ff_step_mm_s = lim_cfg.ff_step_mm_s
     rate = speed_mm_s / gear.per_count[0]  # counts/s of wheel_x
 
     def frame(nbytes: int) -> float:
@@ -676,6 +700,7 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
     t = 0.0
     last_start = -period
     stage_frames = ("fc23ff",) if ff else ("fc23",)
+    last_latch = (0.0, False)  # the last write's latch: when, held back
     while t < seconds + 1.0:
         # the encoder reading (its counts latched when the request has arrived)
         if tcp:
@@ -694,6 +719,7 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
             dt, typical = cycle_dt(t - last_start, typical, period, free_running, max_free)
         aligner.period_s = planner.period_s = t - last_start
         last_start = t
+        planner.observe_latch(last_latch[0], last_latch[1])
         aligner.rates.update(0.5 * (t + t_enc_done), (counts, 0, 0))
         known = gear.apply(known0, (counts, 0, 0))
         sol = mode.step(stereo, known)
@@ -711,12 +737,19 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
             eff_l, done_l = exchange(t_issue, stage_frames)
             eff_r, done_r = exchange(done_l if shared else t_issue, stage_frames)
             if latch:  # the broadcast: both take their setpoints at its end (next 1 ms step)
-                done_r = done_r + frame(FRAMES["latch"][0])
-                eff_l = eff_r = done_r
-        events.append((eff_l, 0, out[0], vel[0]))
-        events.append((eff_l, 1, out[1], vel[1]))
-        events.append((eff_r, 2, out[2], vel[2]))
-        events.append((eff_r, 3, out[3], vel[3]))
+                by = planner.latch_by_s
+                if by is not None and done_r > by:  # held back (too late): nothing applies
+                    eff_l = eff_r = math.inf
+                    last_latch = (0.0, True)
+                else:
+                    done_r = done_r + frame(FRAMES["latch"][0])
+                    eff_l = eff_r = done_r
+                    last_latch = (done_r, False)
+        if math.isfinite(eff_l):
+            events.append((eff_l, 0, out[0], vel[0]))
+            events.append((eff_l, 1, out[1], vel[1]))
+            events.append((eff_r, 2, out[2], vel[2]))
+            events.append((eff_r, 3, out[3], vel[3]))
         aligner.schedule.observe(done_l - t_issue, done_r - t_issue)
         # the next cycle: after the period, and on RTU after the stage exchanges are done
         t = max(t + period, max(done_l, done_r) if not tcp else t_issue)
@@ -729,6 +762,10 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
         now = i * step
         while j < len(events) and events[j][0] <= now:
             _, k, sp, v = events[j]
+            if _DBG is not None:
+                osp, ov, ota = drive[k]
+                _DBG.append((k, events[j][0],
+                             osp + ov * min(events[j][0] - ota, FF_HOLD_S) - sp, v - ov, sp, v))
             drive[k] = [sp, v, events[j][0]]
             j += 1
         for k in range(4):
@@ -905,7 +942,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     help="with --model-step: a linear drive of this time constant instead of "
                          "the simulator's (an experiment)")
     ap.add_argument("--lookahead-ff", action="store_true",
-                    help="with --model-step: the planner's lookahead_ff experiment")
+                    help="the planner's look-ahead feed-forward during a limited move "
+                         "(loop.lookahead_ff = true; live and with --model-step)")
     ap.add_argument("--drive", choices=("position-loop", "profile"), default="position-loop",
                     help="the simulator's stage drive model, live and in the models "
                          "(hil_tests/sim/physics.py; default position-loop, the simulator's "
@@ -921,6 +959,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     help="mm/s²: the simulated drives' torque limit as an acceleration (the "
                          "axis' a_max; 0: the simulator's 500), live and in the models; the "
                          "daemon's limits.amax_mm_s2 stays as configured (400)")
+    ap.add_argument("--dump-step", default="",
+                    help="a directory: each daemon's 60 mm step as JSON (the probe's samples "
+                         "and the simulator's write log)")
     ap.add_argument("--jitter-ms", type=float, default=0.5,
                     help="with --model-step: the device turnaround's and compute's jitter")
     ap.add_argument("--turnaround-ms", type=float, default=0.5,
@@ -946,7 +987,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     badv = [x for x in variants if x not in every]
     if badv:
         ap.error(f"unknown variant {badv[0]!r} (variants: {', '.join(every)})")
-    res = run(layouts, args.quick, variants=variants, drive=drive)
+    res = run(layouts, args.quick, variants=variants, drive=drive,
+              loop_extra={"lookahead_ff": True} if args.lookahead_ff else None,
+              dump_dir=Path(args.dump_step) if args.dump_step else None)
     res["goal"] = goal(res)
     res["goal_checks"] = goal_checks(res)
     for k in LATCH_VARIANTS:

@@ -201,6 +201,15 @@ class LimitsConfig(BaseModel):
     #: retired 25 cycles were at the TCP default 250 Hz, below the default comm-loss trip
     #: (docs/service.md, "Supervision")
     following_error_ms: float = Field(default=200.0, gt=0, le=60_000)
+    #: a limited move with `loop.lookahead_ff`: the largest change of a stage's feed-forward
+    #: velocity from one write to the next (mm/s), so its accelerations are at most this over
+    #: the interval between writes (and amax). A drive follows a step of its velocity
+    #: reference linearly, without reaching its torque limit, up to about its torque-limited
+    #: acceleration / (2π · speed-loop bandwidth): 500 mm/s² / (2π · 40 Hz) = 2 mm/s for the
+    #: simulated ds-stage. Beyond it the axes that move most saturate first and the stages
+    #: leave the model point (docs/PERFORMANCE.md, issue 14). At 250 Hz amax bounds alone;
+    #: on a 35 Hz RTU bus a move accelerates at ~70 mm/s²
+    ff_step_mm_s: float = Field(default=2.0, gt=0, le=10_000)
     axes: AxesLimits = Field(default_factory=AxesLimits)
     # precision bound: the largest ground displacement (m) per 1 um of error in one known stage
     # coordinate a step may have (service/precision.py); None switches the check off. 1 m per um
@@ -258,6 +267,11 @@ class LoopConfig(BaseModel):
     #: (the default): on exactly where that holds (`DaemonConfig.latch_on`); true: on, and
     #: refused where it cannot work; false: off (the stages' `latch_mode` is written 0)
     broadcast_latch: bool | Literal["auto"] = "auto"
+    #: during a limited move (the coordinated limiter travelling toward a still target) the
+    #: stages' feed-forward is the velocity onto the limiter's next setpoint, and each step
+    #: continues from where that velocity took the drives in real time (service.motion,
+    #: `SetpointPlanner.lookahead_ff`); false: zero feed-forward during such a move
+    lookahead_ff: bool = False
 
     @model_validator(mode="before")
     @classmethod

@@ -184,6 +184,8 @@ class Controller:
         self._latched_s = 0.0  # when the last broadcast latch was sent (monotonic s)
         self.latches = 0  # broadcast latches sent (loop.broadcast_latch)
         self.latch_errors = 0  # broadcast latches that failed
+        self.latches_held = 0  # broadcast latches held back: too late (Output.latch_by_s)
+        self._latch_held_issue_s = -1.0  # the issue instant of the exchanges last held back
         self._free_running = config.any_rtu
         # ---- loop-thread state (touched only by the loop thread once started) ----
         #: the update: the instrument state and everything a cycle decides (service.cycle)
@@ -433,7 +435,7 @@ class Controller:
         """One cycle: read -> update -> write (see the module docstring)."""
         r = await self._read(now)
         out = self._u.step(r, now, self._wall(), dt)
-        self._issue_stages(out.control, out.setpoints, out.velocities)
+        self._issue_stages(out.control, out.setpoints, out.velocities, out.latch_by_s)
         u = self._u
         if u.events:
             self._perform(u.events)
@@ -501,10 +503,14 @@ class Controller:
             # what the exchange wrote was pending when it read the actual positions: the
             # stages were following the setpoints of the last latch before it
             r.effect = self._in_effect
+            r.latched_s = 0.0
+            r.latch_skipped = self._latch_held_issue_s == fl.issued_s
             if self._latched_s > fl.issued_s:  # its latch went out (the right task sent it)
                 self._in_effect = (fl.setpoints, fl.velocities, self._latched_s)
+                r.latched_s = self._latched_s
         else:
             r.effect = None
+            r.latched_s, r.latch_skipped = 0.0, False
 
     def _take_commands(self, out: list[Pending]) -> None:
         for _ in range(MAX_COMMANDS_PER_CYCLE):  # a flood waits for later cycles
@@ -582,11 +588,12 @@ class Controller:
 
     # ---------------------------------------------------------------- write
     def _issue_stages(self, control: int, setpoints: Quad,
-                      velocities: Quad | None = None) -> None:
+                      velocities: Quad | None = None, latch_by_s: float | None = None) -> None:
         """Start both stage exchanges (FC23, or FC16 + FC03; the buses concurrently) with
         `setpoints` (mm) and `control`, without waiting for them: they run while the loop
         publishes, sleeps and reads the next cycle's encoders (`_collect_stages`).
-        `velocities` (mm/s): the feed-forward, passed only when a stage has `feed_forward`."""
+        `velocities` (mm/s): the feed-forward, passed only when a stage has `feed_forward`;
+        `latch_by_s`: the broadcast latch is held back if it would go out after it."""
         inst = self._inst
         now = self._clock()
         o_left, o_right = self.stage_deadline_offsets_s
@@ -602,7 +609,7 @@ class Controller:
             jr = inst.right.exchange(sp[2], sp[3], control, now + o_right)
         tl = loop.create_task(self._timed(jl))
         if self._latch is not None:  # the right exchange's task sends the latch after both
-            jr = self._then_latch(jr, tl, now + o_right)
+            jr = self._then_latch(jr, tl, now + o_right, latch_by_s, now)
         self._inflight = _Inflight(tl, loop.create_task(self._timed(jr)), control, sp, now, v)
 
     async def _send_latch(self, deadline_s: float | None) -> None:
@@ -622,16 +629,23 @@ class Controller:
             log.exception("broadcast latch failed")
 
     async def _then_latch(self, job: Awaitable[Any], other: asyncio.Task[Any],
-                          deadline_s: float) -> Any:
+                          deadline_s: float, latch_by_s: float | None = None,
+                          issued_s: float = 0.0) -> Any:
         """`job` (the right exchange), then, once `other` (the left one) is done too, the
-        latch: its time counts into the right exchange's round trip (the bus schedule)."""
+        latch: its time counts into the right exchange's round trip (the bus schedule). Past
+        `latch_by_s` it is held back (counted): the stages keep following the last latched
+        setpoints, the next cycle's overwrite these pending ones."""
         try:
             return await job
         finally:
             task = asyncio.current_task()
             if task is None or not task.cancelling():  # (never cancelled today)
                 await asyncio.wait((other,))
-                await self._send_latch(deadline_s)
+                if latch_by_s is not None and self._clock() > latch_by_s:
+                    self.latches_held += 1
+                    self._latch_held_issue_s = issued_s
+                else:
+                    await self._send_latch(deadline_s)
 
     def _perform(self, events: list[Event]) -> None:
         """The update's store writes, in order (never blocking: the store's writer thread)."""
@@ -802,7 +816,8 @@ class Controller:
             max_period_ms=self.config.max_period_s * 1000.0,
             comm_loss_trip_ms=self.config.comm_loss_trip_s * 1000.0,
             broadcast_latch=self._latch is not None, latches=self.latches,
-            latch_errors=self.latch_errors, feed_forward=self._feed_forward)
+            latch_errors=self.latch_errors, latches_held=self.latches_held,
+            feed_forward=self._feed_forward)
         # the driver counters of one device per call, in turn: each refresh sorts its 1024
         # latency samples, and three at once made one cycle in 50 ~0.3 ms longer
         k = self._refresh_next

@@ -36,6 +36,8 @@ Quad = tuple[float, float, float, float]
 BISECT_STEPS = 30
 #: Relative tolerance of the limit checks (float round-off of the projections).
 REL_TOL = 1e-9
+#: `advance` stops on the target when its way passes within this fraction of the distance
+ON_WAY_REL = 1e-6
 
 
 def project4(stereo: Stereo, p: Vec3) -> Quad:
@@ -50,8 +52,8 @@ class CoordinatedLimiter:
 
     `limits`: the four axes in the order xl, yl, xr, yr (service.safety.AXES)."""
 
-    __slots__ = ("held", "limits", "point_m", "setpoints_mm", "stereo", "velocities_mm_s",
-                 "velocity_m_s")
+    __slots__ = ("held", "limits", "plan_mm_s2", "point_m", "setpoints_mm", "stereo",
+                 "velocities_mm_s", "velocity_m_s")
 
     def __init__(self, stereo: Stereo, limits: Sequence[AxisLimits], point_m: Vec3) -> None:
         if len(limits) != 4:
@@ -67,6 +69,10 @@ class CoordinatedLimiter:
         #: comparator), so no model point is within one step of them; the caller must move them
         #: another way (the per-axis limiter), a coordinated hold would last for ever
         self.held = False
+        #: the acceleration each axis plans with (mm/s², at most its amax; None: amax):
+        #: speeding up and braking on schedule at it, slowing down faster (up to amax) only
+        #: when already too fast to stop on the target at it, so a lower plan never overshoots
+        self.plan_mm_s2: Quad | None = None
 
     def reset(self, point_m: Vec3, velocities_mm_s: Quad = (0.0, 0.0, 0.0, 0.0),
               velocity_m_s: Vec3 = (0.0, 0.0, 0.0)) -> None:
@@ -91,20 +97,81 @@ class CoordinatedLimiter:
         """True when the last step left every axis at zero velocity."""
         return not any(self.velocities_mm_s)
 
-    def peek(self, target_m: Vec3, dt_s: float) -> tuple[Quad, bool] | None:
-        """What the next `step(target_m, dt_s)` would give (None: it would hold),
-        the state left unchanged (the plan one cycle ahead: the feed-forward of a limited
-        move lands on it)."""
+    def peek(self, target_m: Vec3, dt_s: float) -> tuple[Quad, bool, Vec3] | None:
+        """What the next `step(target_m, dt_s)` would give, with the model velocity of that
+        step (m/s; None: it would hold), the state left unchanged (the plan one cycle ahead:
+        the feed-forward of a limited move lands on it)."""
         saved = (self.point_m, self.velocity_m_s, self.setpoints_mm, self.velocities_mm_s,
                  self.held)
         try:
             q, reached = self.step(target_m, dt_s)
             if self.held:
                 return None
+            w = self.velocity_m_s
         finally:
             (self.point_m, self.velocity_m_s, self.setpoints_mm, self.velocities_mm_s,
              self.held) = saved
+        return q, reached, w
+
+    def advance(self, w_m_s: Vec3, dt_s: float, target_m: Vec3) -> tuple[Quad, bool] | None:
+        """Move the point on at model velocity `w_m_s` (m/s) for `dt_s` of real time, stopping
+        on `target_m` if the way passes it: (the four setpoints mm, whether the target was
+        reached). The velocity is the one the drives were given with the last setpoints (their
+        feed-forward, `peek`'s step): their references moved on that way since, so this
+        setpoint continues them without a jump whatever the cycle's length. None (the state
+        unchanged) if the new point does not project or leaves a soft limit."""
+        p, q0 = self.point_m, self.setpoints_mm
+        if not (dt_s > 0.0 and math.isfinite(dt_s)):
+            return None
+        d = (target_m[0] - p[0], target_m[1] - p[1], target_m[2] - p[2])
+        ww = w_m_s[0] ** 2 + w_m_s[1] ** 2 + w_m_s[2] ** 2
+        reached = False
+        if ww == 0.0:
+            pn = p
+            reached = p == target_m
+        else:
+            # the instant the way is nearest the target, and how near it passes
+            s = (d[0] * w_m_s[0] + d[1] * w_m_s[1] + d[2] * w_m_s[2]) / ww
+            miss2 = ((d[0] - w_m_s[0] * s) ** 2 + (d[1] - w_m_s[1] * s) ** 2
+                     + (d[2] - w_m_s[2] * s) ** 2)
+            dd = d[0] ** 2 + d[1] ** 2 + d[2] ** 2
+            if 0.0 <= s <= dt_s and miss2 <= ON_WAY_REL ** 2 * dd:
+                pn, reached = target_m, True
+            else:
+                pn = (p[0] + w_m_s[0] * dt_s, p[1] + w_m_s[1] * dt_s, p[2] + w_m_s[2] * dt_s)
+        try:
+            q = project4(self.stereo, pn)
+        except (SolverError, ArithmeticError, ValueError):
+            return None
+        for i in range(4):
+            lim = self.limits[i]
+            if not math.isfinite(q[i]):
+                return None
+            if lim.min_mm <= q0[i] <= lim.max_mm and not lim.min_mm <= q[i] <= lim.max_mm:
+                return None
+        self.held = False
+        self.velocity_m_s = ((pn[0] - p[0]) / dt_s, (pn[1] - p[1]) / dt_s, (pn[2] - p[2]) / dt_s)
+        self.velocities_mm_s = ((q[0] - q0[0]) / dt_s, (q[1] - q0[1]) / dt_s,
+                                (q[2] - q0[2]) / dt_s, (q[3] - q0[3]) / dt_s)
+        self.point_m = pn
+        self.setpoints_mm = q
         return q, reached
+
+    def _plan_a(self, i: int) -> float:
+        lim = self.limits[i]
+        plan = self.plan_mm_s2
+        return lim.amax_mm_s2 if plan is None else min(plan[i], lim.amax_mm_s2)
+
+    def _dv_bounds(self, i: int, dt_s: float) -> tuple[float, float]:
+        """(the lowest, the highest) velocity change of axis i in one step (mm/s): speeding
+        up by the planned acceleration, slowing down by up to amax."""
+        u = self.velocities_mm_s[i]
+        up, full = self._plan_a(i) * dt_s, self.limits[i].amax_mm_s2 * dt_s
+        if u > 0.0:
+            return -full, up
+        if u < 0.0:
+            return -up, full
+        return -up, up
 
     def _feasible(self, q: Quad, dt_s: float) -> bool:
         q0, u = self.setpoints_mm, self.velocities_mm_s
@@ -113,7 +180,9 @@ class CoordinatedLimiter:
             v = (q[i] - q0[i]) / dt_s
             if abs(v) > lim.vmax_mm_s * (1.0 + REL_TOL):
                 return False
-            if abs(v - u[i]) > lim.amax_mm_s2 * dt_s * (1.0 + REL_TOL) + REL_TOL * lim.vmax_mm_s:
+            lo, hi = self._dv_bounds(i, dt_s)
+            tol = REL_TOL * lim.amax_mm_s2 * dt_s + REL_TOL * lim.vmax_mm_s
+            if not lo - tol <= v - u[i] <= hi + tol:
                 return False
             if lim.min_mm <= q0[i] <= lim.max_mm and not lim.min_mm <= q[i] <= lim.max_mm:
                 return False
@@ -132,10 +201,10 @@ class CoordinatedLimiter:
             dv = (end[1][i] - q0[i]) / dt_s - v0
             if dv == 0.0:
                 continue
-            for bound in (lim.vmax_mm_s, u[i] + lim.amax_mm_s2 * dt_s, -lim.vmax_mm_s,
-                          u[i] - lim.amax_mm_s2 * dt_s):
+            lo, hi = self._dv_bounds(i, dt_s)
+            for bound, upper in ((lim.vmax_mm_s, True), (u[i] + hi, True),
+                                 (-lim.vmax_mm_s, False), (u[i] + lo, False)):
                 g = (bound - v0) / dv
-                upper = bound in (lim.vmax_mm_s, u[i] + lim.amax_mm_s2 * dt_s)
                 if (dv > 0.0) == upper and 0.0 <= g < g_max:
                     g_max = g
 
@@ -177,7 +246,7 @@ class CoordinatedLimiter:
             if d <= 0.0:
                 continue
             lim = self.limits[i]
-            speed = min(lim.vmax_mm_s, d / dt_s, stopping_speed(d, lim.amax_mm_s2, dt_s))
+            speed = min(lim.vmax_mm_s, d / dt_s, stopping_speed(d, self._plan_a(i), dt_s))
             frac = min(frac, speed * dt_s / d)
         w0 = self.velocity_m_s
         wt = ((target_m[0] - p[0]) * frac / dt_s, (target_m[1] - p[1]) * frac / dt_s,

@@ -321,6 +321,32 @@ class TimeAligner:
                           self.rates.rates, hs, self.feed_forward or hs[1] > hs[0])
 
 
+#: ds-stage: a feed-forward velocity moves the target on for at most this long after its
+#: setpoint took effect (docs/simulator.md, `velocity_x`); the following error's reference
+#: and the look-ahead's real-time step count on it.
+FF_HOLD_S = 0.1
+#: Smoothing of the expected interval between writes (per write; the controller's typical
+#: period uses the same).
+TYPICAL_ALPHA = 0.05
+
+#: A look-ahead write's latch later than expected by more than this is held back (s): at
+#: 40 mm/s the drives' references would jump back by 120 µm, beyond what a position loop of
+#: 40/s follows without reaching a 500 mm/s² torque limit (`limits.ff_step_mm_s`).
+LATCH_LATE_S = 0.003
+
+
+@dataclass(frozen=True, slots=True)
+class _RtRecord:
+    """The coordinated limiter's state after a look-ahead write (model m, m/s; stage mm,
+    mm/s) and the model velocity its feed-forward gave the drives (m/s)."""
+
+    point_m: tuple[float, float, float]
+    velocity_m_s: tuple[float, float, float]
+    setpoints_mm: tuple[float, float, float, float]
+    velocities_mm_s: tuple[float, float, float, float]
+    committed_m_s: tuple[float, float, float]
+
+
 #: The limited model velocity tracks the wheels' when within this fraction of it.
 TRACKING_TOL = 0.25
 
@@ -403,8 +429,10 @@ class SetpointPlanner:
     kept on what is written, so either can take over.
     """
 
-    __slots__ = ("_coord", "_coord_reached", "_last_point", "_last_w", "_own", "aligner",
-                 "coordinated", "limits", "lookahead_ff", "period_s", "velocity")
+    __slots__ = ("_coord", "_coord_reached", "_issue_s", "_last_point", "_last_w",
+                 "_latch_off_s", "_latched_s", "_own", "_rt_applied", "_rt_held",
+                 "_rt_interval", "_rt_rec", "_rt_t", "_rt_w", "aligner", "coordinated",
+                 "ff_step_mm_s", "latch_by_s", "limits", "lookahead_ff", "period_s", "velocity")
 
     def __init__(self, limits: Sequence[AxisLimits], aligner: TimeAligner,
                  coordinated: bool = True) -> None:
@@ -429,13 +457,76 @@ class SetpointPlanner:
         #: slower or jittery loop the drives arrive at the target with a velocity lag and
         #: overshoot it, and live the step's x-parallax got worse (16 -> 23 µm p99, y 25 -> 15)
         self.lookahead_ff = False
+        #: real time (look-ahead): the model velocity the last write's feed-forward gave the
+        #: drives (m/s; None: the last write was not a look-ahead step), that write's issue
+        #: instant (monotonic s) and the smoothed interval between writes (s, 0 = unknown)
+        self._rt_w: tuple[float, float, float] | None = None
+        #: with `lookahead_ff`: the largest change of an axis' feed-forward from one write to
+        #: the next in a limited move (mm/s; 0 = amax alone), `limits.ff_step_mm_s`
+        self.ff_step_mm_s = 0.0
+        #: under the broadcast latch (`observe_latch`): the issue instant of the last write,
+        #: when the last latch went out, the smoothed time from a write's issue to its latch
+        #: (s); the limiter's state after the last look-ahead write (`_RtRecord`) and after
+        #: the last one latched; the last latch was held back (`latch_by_s`)
+        self._issue_s = 0.0
+        self._latched_s = 0.0
+        self._latch_off_s = 0.0
+        self._rt_rec: _RtRecord | None = None
+        self._rt_applied: _RtRecord | None = None
+        self._rt_held = False
+        #: the latest instant this write's latch may go out (monotonic s; None: any): a
+        #: look-ahead write continues the drives' references at its expected latch; a latch
+        #: later than that by `LATCH_LATE_S` would make them jump back by their motion
+        #: meanwhile, so it is held back (never two in a row) and the next write continues
+        #: from the last latched one
+        self.latch_by_s: float | None = None
+        self._rt_t = 0.0
+        self._rt_interval = 0.0
 
     def reset(self) -> None:
         """Forget the model-point history (after a stop, a fault, a new orientation)."""
         self._last_point = None
         self._last_w = (0.0, 0.0, 0.0)
         self._own = None
+        self._rt_w = None
+        self._rt_rec = self._rt_applied = None
+        self._rt_held = False
+        self.latch_by_s = None
         self.velocity = ZERO4
+
+    def observe_latch(self, latched_s: float, held: bool) -> None:
+        """The broadcast latch of the last write: when it went out (monotonic s, 0: it did
+        not) and whether it was held back (`latch_by_s`). Call once per cycle before `step`
+        (the collected exchanges are the last write's)."""
+        rec, self._rt_rec = self._rt_rec, None
+        self._rt_held = False
+        self.latch_by_s = None
+        if latched_s > 0.0:
+            off = latched_s - self._issue_s
+            if self._issue_s > 0.0 and 0.0 < off < FF_HOLD_S:
+                self._latch_off_s = off if self._latch_off_s <= 0.0 else (
+                    self._latch_off_s + TYPICAL_ALPHA * (off - self._latch_off_s))
+            self._latched_s = latched_s
+            self._rt_applied = rec
+        elif held and self._rt_applied is not None:
+            self._rt_held = True  # the stages follow the write before: continue from it
+        else:
+            self._rt_applied = None
+        self._issue_s = 0.0
+
+    def _interval_s(self, t_issue_s: float, dt_s: float) -> tuple[float, float]:
+        """(the real time since the last write's issue, capped at `FF_HOLD_S`: how far the
+        drives' references moved on since; the expected interval to the next write), s. The
+        expected interval is smoothed like the controller's typical period."""
+        since = t_issue_s - self._rt_t if self._rt_t > 0.0 else 0.0
+        self._rt_t = t_issue_s
+        if not (0.0 < since < 1.0):
+            since = 0.0
+        if since > 0.0:
+            base = self._rt_interval if self._rt_interval > 0.0 else since
+            self._rt_interval = base + TYPICAL_ALPHA * (min(since, FF_HOLD_S) - base)
+        expect = self._rt_interval if self._rt_interval > 0.0 else dt_s
+        return min(since, FF_HOLD_S), expect
 
     def step(self, safety: StageSafety, mode_name: str, mode: Any, stereo: Any,
              known: Sequence[float], gearing: Any, solution: Any,
@@ -445,15 +536,26 @@ class SetpointPlanner:
         """This cycle's four setpoints (mm); `velocity` their feed-forward (mm/s)."""
         coordinated = (self.coordinated and stereo is not None and solution is not None
                        and solution.model_valid and mode_name in POINT_MODES and dt_s > 0.0)
+        since_s, expect_s = self._interval_s(t_issue_s, dt_s)
+        self._issue_s = t_issue_s
+        self.latch_by_s = None
+        latched = self.aligner.schedule.latch and self._latch_off_s > 0.0 and self._latched_s
+        if latched:
+            # under the latch the drives' references run from the last latch on: this write
+            # takes effect at its own latch, expected the usual time after its issue
+            since_s = min(t_issue_s + self._latch_off_s - self._latched_s, FF_HOLD_S)
         if coordinated:
             lead = self.aligner.lead(mode_name, mode, stereo, known, gearing, t_sample_s,
                                      t_issue_s, dt_s)
-            got = self._coordinated(safety, stereo, solution, target, lead, dt_s)
+            got = self._coordinated(safety, stereo, solution, target, lead, dt_s,
+                                    since_s, expect_s)
             if got is not None:
                 out, self.velocity = got
                 self._remember(stereo, out, dt_s)
                 return out
         self._own = None
+        self._rt_w = None
+        self._rt_rec = None
         aligned, vel = self.aligner.motion(mode_name, mode, stereo, known, gearing,
                                            t_sample_s, t_issue_s, dt_s, target, bounds)
         out = safety.step(aligned, dt_s)
@@ -498,7 +600,8 @@ class SetpointPlanner:
 
     def _coordinated(self, safety: StageSafety, stereo: Any, solution: Any,
                      target_mm: tuple[float, float, float, float],
-                     lead: ModelLead | None, dt_s: float
+                     lead: ModelLead | None, dt_s: float, since_s: float = 0.0,
+                     expect_s: float = 0.0
                      ) -> tuple[tuple[float, float, float, float],
                                 tuple[float, float, float, float]] | None:
         """(setpoints, feed-forward) of the coordinated step toward the time-aligned model
@@ -523,7 +626,38 @@ class SetpointPlanner:
             vel = tuple(ax.velocity_mm_s for ax in safety.axes)
             coord.sync(self._last_point, prev, vel, w)  # type: ignore[arg-type]
         aim = lead.point_m if lead is not None else target
-        q, reached = coord.step(aim, dt_s)
+        look = self.lookahead_ff and self.aligner.enabled and self.aligner.feed_forward
+        committed = self._rt_w
+        self._rt_w = None
+        advanced = None
+        held = self._rt_held and self._rt_applied is not None
+        if held:
+            # the last write's latch was held back: the stages follow the one before, and so
+            # does the limiter (its state then, and the velocity it gave the drives)
+            rec = self._rt_applied
+            assert rec is not None
+            coord.sync(rec.point_m, rec.setpoints_mm, rec.velocities_mm_s, rec.velocity_m_s)
+            committed = rec.committed_m_s
+            for ax, q_mm, v_mm_s in zip(safety.axes, rec.setpoints_mm, rec.velocities_mm_s,
+                                        strict=True):
+                ax.position_mm, ax.velocity_mm_s = q_mm, v_mm_s
+        limited = look and (lead is None or self._beyond_vmax(stereo, coord.point_m, lead))
+        # a limited move plans its accelerations so that no feed-forward changes by more than
+        # `ff_step_mm_s` from one write to the next (slowing down harder only if it must)
+        step_s = expect_s or dt_s
+        coord.plan_mm_s2 = (tuple(min(lim.amax_mm_s2, self.ff_step_mm_s / step_s)
+                                  for lim in self.limits)  # type: ignore[assignment]
+                            if limited and self.ff_step_mm_s > 0.0 else None)
+        if (limited and (self._own is not None or held) and since_s > 0.0
+                and (committed is not None or coord.at_rest)):
+            # real time: the drives' references moved on at the last feed-forward since the
+            # last write; this setpoint is where they got to (no jump at the write, whatever
+            # the cycle's length), stopping on the target
+            advanced = coord.advance(committed or (0.0, 0.0, 0.0), since_s, aim)
+        if advanced is not None:
+            q, reached = advanced
+        else:
+            q, reached = coord.step(aim, dt_s)
         if coord.held:
             # the last setpoints are not one stereo point (the comparator's held stage, any
             # parallax): no model point is within one step of them, the coordinated limiter
@@ -536,7 +670,8 @@ class SetpointPlanner:
         # the limiter steps once per cycle with dt capped at the nominal period: in real time
         # (a loop slower than nominal) its step takes the measured period
         real = self.period_s if self.period_s > dt_s else dt_s
-        w = (w[0] * dt_s / real, w[1] * dt_s / real, w[2] * dt_s / real)
+        if advanced is None:
+            w = (w[0] * dt_s / real, w[1] * dt_s / real, w[2] * dt_s / real)
         tracking = lead is not None and any(lead.velocity_m_s) and (
             reached or _near(w, lead.velocity_m_s))
         if tracking:
@@ -559,18 +694,32 @@ class SetpointPlanner:
                                                  q=q, dt_s=dt_s)
         ff = ZERO4
         if self.aligner.feed_forward:
-            look = self.lookahead_ff and self.aligner.enabled
             if lead is not None and (tracking or lead.right_after_s > 0.0 or not look):
                 ff = self._feed_forward(stereo, p, w, lead.right_after_s)
             elif look and not reached:
                 # a limited move (toward a still target, or far behind the wheels): the
                 # velocity that takes each drive from this setpoint to the limiter's next one
-                # in one cycle (its plan one step ahead), so the drive's own extrapolation
-                # (setpoint + v·t) follows the planned path, every axis in proportion
-                ff = self._lookahead(coord, aim, q, dt_s)
+                # in the expected interval to the next write (its plan one step ahead), so
+                # the drive's own extrapolation (setpoint + v·t) follows the planned path,
+                # every axis in proportion; the next step continues from where that took them
+                ff, self._rt_w = self._lookahead(coord, aim, q, step_s)
+            elif look and lead is None:
+                self._rt_w = (0.0, 0.0, 0.0)  # at rest on the target: nothing moves on
         outq = (out[0], out[1], out[2], out[3])
-        self._write_into(safety, outq, dt_s)
+        if self._rt_w is not None and advanced is not None:
+            self._rt_rec = _RtRecord(coord.point_m, coord.velocity_m_s, outq,
+                                     coord.velocities_mm_s, self._rt_w)
+            if (self.aligner.schedule.latch and self._latch_off_s > 0.0 and not held
+                    and self._rt_applied is not None):
+                self.latch_by_s = self._issue_s + self._latch_off_s + LATCH_LATE_S
+        self._write_into(safety, outq, since_s if advanced is not None else dt_s)
         return outq, ff
+
+    def _beyond_vmax(self, stereo: Any, p: tuple[float, float, float], lead: ModelLead) -> bool:
+        """The wheels move the mark faster than some axis' vmax at `p` (a jump of the counts
+        reads as a huge rate for one reading): a limited move, not a motion to track."""
+        v = self._feed_forward(stereo, p, lead.velocity_m_s, 0.0, clip=False)
+        return any(abs(a) > lim.vmax_mm_s for a, lim in zip(v, self.limits, strict=True))
 
     def _shifted_right(self, stereo: Any, safety: StageSafety, p: tuple[float, float, float],
                        w: tuple[float, float, float], shift: float,
@@ -600,27 +749,30 @@ class SetpointPlanner:
 
     def _lookahead(self, coord: CoordinatedLimiter, aim: tuple[float, float, float],
                    q: tuple[float, float, float, float], dt_s: float
-                   ) -> tuple[float, float, float, float]:
-        """Each axis' velocity (mm/s) from setpoints `q` to the limiter's next step toward
-        `aim` (the same dt: the next write comes a typical period later), within +-vmax;
-        zero if that step holds."""
+                   ) -> tuple[tuple[float, float, float, float],
+                              tuple[float, float, float] | None]:
+        """(each axis' velocity (mm/s) from setpoints `q` to the limiter's next step toward
+        `aim` in `dt_s`, the expected interval to the next write, within +-vmax; the model
+        velocity of that step, m/s): zeros and None if that step holds."""
         got = coord.peek(aim, dt_s)
         if got is None:
-            return ZERO4
-        nxt = got[0]
+            return ZERO4, None
+        nxt, _, w = got
         res = []
         for a, b, lim in zip(q, nxt, self.limits, strict=True):
             v = (b - a) / dt_s
-            if not math.isfinite(v):
-                return ZERO4
-            res.append(min(max(v, -lim.vmax_mm_s), lim.vmax_mm_s))
-        return res[0], res[1], res[2], res[3]
+            if not math.isfinite(v) or abs(v) > lim.vmax_mm_s * (1.0 + 1e-9):
+                return ZERO4, None
+            res.append(v)
+        if not all(math.isfinite(c) for c in w):
+            return ZERO4, None
+        return (res[0], res[1], res[2], res[3]), w
 
     def _feed_forward(self, stereo: Any, p: tuple[float, float, float],
-                      w: tuple[float, float, float], shift: float
+                      w: tuple[float, float, float], shift: float, clip: bool = True
                       ) -> tuple[float, float, float, float]:
         """Each axis' velocity (mm/s) of the model point `p` moving at `w`, the right stage's
-        at its shifted instant, within +-vmax."""
+        at its shifted instant, within +-vmax (unless not `clip`)."""
         eps = VELOCITY_EPS_S
         out = []
         try:
@@ -635,5 +787,5 @@ class SetpointPlanner:
         for v, lim in zip(out, self.limits, strict=True):
             if not math.isfinite(v):
                 return ZERO4
-            res.append(min(max(v, -lim.vmax_mm_s), lim.vmax_mm_s))
+            res.append(min(max(v, -lim.vmax_mm_s), lim.vmax_mm_s) if clip else v)
         return res[0], res[1], res[2], res[3]

@@ -100,6 +100,9 @@ class LoopStats:
     broadcast_latch: bool = False
     latches: int = 0
     latch_errors: int = 0
+    #: latches held back because they came too late for a limited move's setpoints
+    #: (`Output.latch_by_s`; the stages kept following the last latched ones)
+    latches_held: int = 0
     #: any stage gets the velocity feed-forward (devices.*.feed_forward as resolved)
     feed_forward: bool = False
 

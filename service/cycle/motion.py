@@ -61,6 +61,8 @@ class Motion:
             config.loop.time_align, shared, config.deadline_offsets_s()["right_stage"],
             latch=config.latch_on))
         self.planner.aligner.feed_forward = config.any_feed_forward
+        self.planner.lookahead_ff = config.loop.lookahead_ff
+        self.planner.ff_step_mm_s = config.limits.ff_step_mm_s
         self.bounds = tuple(AxisBound(*config.limits.axis(a)[:3]) for a in AXIS_NAMES)
         #: (min_mm, max_mm) per axis, for the per-cycle soft-limit check
         self.soft_limits = tuple(config.limits.axis(a)[:2] for a in AXIS_NAMES)
@@ -121,6 +123,7 @@ class Motion:
         for the time alignment."""
         al = self.planner.aligner
         self.planner.period_s = al.period_s = r.period_s
+        self.planner.observe_latch(r.latched_s, r.latch_skipped)
         if r.enc is not None:
             # the counts were latched about half-way through the exchange (the request's
             # arrival), not at its issue

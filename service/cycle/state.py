@@ -72,6 +72,11 @@ class Readings:
     #: latch before (what the exchanges wrote was still pending), with their feed-forward
     #: velocities (mm/s) and when they were latched (monotonic s)
     effect: tuple[Quad, Quad, float] | None = None
+    #: under the broadcast latch: when the collected exchanges' latch went out (monotonic s;
+    #: 0: it did not, or no latch), and whether it was held back because it came too late
+    #: (`Output.latch_by_s`: the stages kept extrapolating the setpoints before)
+    latched_s: float = 0.0
+    latch_skipped: bool = False
     stage_issue_s: float = 0.0  # when the collected stage exchanges were issued (monotonic)
     left_done_s: float = 0.0  # when each exchange ended (answered or failed), monotonic
     right_done_s: float = 0.0

@@ -12,6 +12,7 @@ from service.config import DaemonConfig
 from service.cycle.events import SaveFault
 from service.cycle.state import DEVICE_NAMES, Quad, Readings
 from service.devices import CONTROL_STOP, StageSample
+from service.motion import FF_HOLD_S
 from service.store import LatchedFault
 
 #: after an alarm-reset pulse, alarms are not acted on until both: this long (s; the 25 cycles
@@ -252,9 +253,6 @@ class AlarmSupervisor:
         return ""
 
 
-#: ds-stage: a feed-forward velocity moves the target on for at most this long after its
-#: setpoint took effect (docs/simulator.md, `velocity_x`)
-FF_HOLD_S = 0.1
 
 
 def following_reference(r: Readings) -> Quad | None:

@@ -52,6 +52,11 @@ class Output:
     setpoints: Quad
     #: the feed-forward velocity of each setpoint (mm/s; zero unless time-aligned and moving)
     velocities: Quad = (0.0, 0.0, 0.0, 0.0)
+    #: under the broadcast latch: the latest instant (monotonic s) the latch of these
+    #: setpoints may go out; later it is held back (None: always sent). A limited move's
+    #: setpoints continue the drives' references at the instant they are expected to apply;
+    #: applied much later they would jump back by the drives' motion meanwhile
+    latch_by_s: float | None = None
 
 
 def alarm_at_start(name: str, s: StageSample) -> str:
@@ -127,9 +132,10 @@ class Update:
                 st.velocity = (0.0, 0.0, 0.0, 0.0)
         else:
             self.motion.hold_actual(st)
+        moving = st.state == "running" and not st.braking
         out = Output(self._control_word(), st.commanded,
-                     st.velocity if st.state == "running" and not st.braking
-                     else (0.0, 0.0, 0.0, 0.0))
+                     st.velocity if moving else (0.0, 0.0, 0.0, 0.0),
+                     self.motion.planner.latch_by_s if moving else None)
         # an open feature takes the foot switch (a vertex, or its run toggled)
         if rising and st.state != "fault" and self.features.on_foot(st, wall_s):
             rising = False
