@@ -618,7 +618,7 @@ _DBG: list | None = None
 def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float = 3.0,
                     seed: int = 1, jitter_s: float = 0.0005, turnaround_s: float = 0.0005,
                     step_mm: float = 0.0, latch: bool = False, linear_drive_s: float = 0.0,
-                    lookahead_ff: bool = False,
+                    lookahead_ff: bool = True,
                     drive: dict[str, Any] | None = None) -> dict[str, float]:
     """|x-parallax| median / p99 / max, |y-parallax| p99 and the lag median (µm) of wheel_x
     at `speed_mm_s` of left-stage speed in point mode on the demo orientation, the daemon's
@@ -630,8 +630,9 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
     reply), both stages take their setpoints at its end (the variant `default` of the live
     bench with `on`). `linear_drive_s` > 0: an experiment, not the simulator's model: each
     drive a linear first-order position loop with that time constant (plus the feed-forward)
-    instead of the simulator's drive model. `lookahead_ff`: the planner's experiment of that
-    name (`service.motion.SetpointPlanner.lookahead_ff`, off by default). `drive`: the
+    instead of the simulator's drive model. `lookahead_ff`: the planner's limited move in real
+    time (`service.motion.SetpointPlanner.lookahead_ff`, `loop.lookahead_ff`, on by default;
+    off: zero feed-forward during a limited move, the sixth pass's default). `drive`: the
     simulator's drive model (`DEFAULT_DRIVE` when None; `drive_spec`)."""
     import random
 
@@ -825,7 +826,7 @@ def closed_loop_markdown(jitter_s: float = 0.0005, drive: dict[str, Any] | None 
 
 
 def step_model_markdown(jitter_s: float = 0.0005, linear_drive_s: float = 0.0,
-                        lookahead_ff: bool = False, turnaround_s: float = 0.0005,
+                        lookahead_ff: bool = True, turnaround_s: float = 0.0005,
                         drive: dict[str, Any] | None = None) -> str:
     """The closed-loop model's 60 mm step rows: every layout, the variants off / align / on
     and the shipped defaults (`default`: on one shared RTU bus latch + feed-forward, elsewhere
@@ -837,11 +838,11 @@ def step_model_markdown(jitter_s: float = 0.0005, linear_drive_s: float = 0.0,
             else f"the simulator's {drive_label(_physics_kw(drive))} (hil_tests.sim.physics)")
     opts = (f"{f' --linear-drive-ms {linear_drive_s * 1e3:g}' if linear_drive_s else ''}"
             f"{'' if linear_drive_s else drive_opts(_physics_kw(drive))}"
-            f"{' --lookahead-ff' if lookahead_ff else ''}"
+            f"{'' if lookahead_ff else ' --no-lookahead-ff'}"
             f" --jitter-ms {jitter_s * 1e3:g} --turnaround-ms {turnaround_s * 1e3:g}")
     lines = [f"Closed-loop model, 60 mm step of wheel_x (`python -m bench.dynamic --model-step"
              f"{opts}`): the daemon's planner"
-             f"{' (lookahead_ff on)' if lookahead_ff else ''} and {what}, RTU turnaround "
+             f"{'' if lookahead_ff else ' (lookahead_ff off)'} and {what}, RTU turnaround "
              f"{turnaround_s * 1e3:g} ms + U(0, {jitter_s * 1e3:g}) ms, the controller's dt "
              "(`cycle_dt`).", "",
              f"| layout | x-par median µm ({' → '.join(keys)}) | x-par p99 | x-par max | "
@@ -941,9 +942,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--linear-drive-ms", type=float, default=0.0,
                     help="with --model-step: a linear drive of this time constant instead of "
                          "the simulator's (an experiment)")
-    ap.add_argument("--lookahead-ff", action="store_true",
+    ap.add_argument("--no-lookahead-ff", dest="lookahead_ff", action="store_false",
                     help="the planner's look-ahead feed-forward during a limited move "
-                         "(loop.lookahead_ff = true; live and with --model-step)")
+                         "off (loop.lookahead_ff = false, the sixth pass's default: zero "
+                         "feed-forward in a limited move; live and with --model-step)")
     ap.add_argument("--drive", choices=("position-loop", "profile"), default="position-loop",
                     help="the simulator's stage drive model, live and in the models "
                          "(hil_tests/sim/physics.py; default position-loop, the simulator's "
@@ -988,7 +990,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if badv:
         ap.error(f"unknown variant {badv[0]!r} (variants: {', '.join(every)})")
     res = run(layouts, args.quick, variants=variants, drive=drive,
-              loop_extra={"lookahead_ff": True} if args.lookahead_ff else None,
+              loop_extra=None if args.lookahead_ff else {"lookahead_ff": False},
               dump_dir=Path(args.dump_step) if args.dump_step else None)
     res["goal"] = goal(res)
     res["goal_checks"] = goal_checks(res)

@@ -267,11 +267,15 @@ class LoopConfig(BaseModel):
     #: (the default): on exactly where that holds (`DaemonConfig.latch_on`); true: on, and
     #: refused where it cannot work; false: off (the stages' `latch_mode` is written 0)
     broadcast_latch: bool | Literal["auto"] = "auto"
-    #: during a limited move (the coordinated limiter travelling toward a still target) the
-    #: stages' feed-forward is the velocity onto the limiter's next setpoint, and each step
-    #: continues from where that velocity took the drives in real time (service.motion,
-    #: `SetpointPlanner.lookahead_ff`); false: zero feed-forward during such a move
-    lookahead_ff: bool = False
+    #: during a limited move (the coordinated limiter travelling toward a still target: a jump
+    #: of the wheels, a mode change) with a feed-forward stage: the feed-forward is the
+    #: velocity onto the limiter's next setpoint, each setpoint continues the drives'
+    #: references from the last write (or latch) in real time, the accelerations keep every
+    #: feed-forward step within `limits.ff_step_mm_s`, and a latch too late for it is held
+    #: back (service.motion, `SetpointPlanner.lookahead_ff`; docs/service.md "Setpoints in
+    #: motion"); false: zero feed-forward during such a move, each drive chases standing
+    #: setpoints (the 60 mm step's parallax 6-16 µm on one shared RTU bus, 0.1 µm with it)
+    lookahead_ff: bool = True
 
     @model_validator(mode="before")
     @classmethod

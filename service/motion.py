@@ -422,8 +422,16 @@ class SetpointPlanner:
     - the feed-forward velocity (`velocity`, for drives with `feed_forward`) is the limited model
       velocity projected into each stage, while the wheels turn; zero when they stand still
       (a limited move, a stop: the last setpoints are where the stages stop), unless
-      `lookahead_ff` (an experiment, off): then during a limited move the velocity from each
-      setpoint to the limiter's next one (`CoordinatedLimiter.peek`).
+      `lookahead_ff` (`loop.lookahead_ff`, on in the daemon): then a limited move runs in real
+      time: each setpoint is where the last write's feed-forward has taken the drives'
+      references by the instant it takes effect (`CoordinatedLimiter.advance`; under the latch
+      counted from the last latch, `observe_latch`), its feed-forward the velocity onto the
+      limiter's next step over the expected interval (`CoordinatedLimiter.peek`), planned so
+      that no feed-forward changes by more than `ff_step_mm_s` per write; a latch too late
+      for such a write is held back (`latch_by_s`) and the next continues from the last one
+      latched. So the references are continuous whatever the cycle's length, and each velocity
+      step stays within what the drive follows linearly (docs/PERFORMANCE.md, issue 14,
+      seventh pass).
     Elsewhere (parallax, comparator, no model point, or the last setpoints not one stereo point)
     the time-aligned targets go through the per-axis limiter. The per-axis limiter's state is
     kept on what is written, so either can take over.
@@ -450,12 +458,8 @@ class SetpointPlanner:
         self.velocity: tuple[float, float, float, float] = ZERO4
         #: the measured period of the cycle (start to start, s; 0 = unknown): a step's real time
         self.period_s = 0.0
-        #: an experiment, off by default (docs/PERFORMANCE.md, issue 14, fourth pass): during a
-        #: limited move the feed-forward lands each drive on the limiter's next setpoint
-        #: (`_lookahead`) instead of zero. In the closed-loop model it cut the 60 mm step's
-        #: parallax on the shared bus at 62 Hz (x 16.6 -> 2.3, y 21.9 -> 1.9 µm p99), but at a
-        #: slower or jittery loop the drives arrive at the target with a velocity lag and
-        #: overshoot it, and live the step's x-parallax got worse (16 -> 23 µm p99, y 25 -> 15)
+        #: a limited move in real time with the look-ahead feed-forward (the class docstring;
+        #: `loop.lookahead_ff`, on in the daemon; False: zero feed-forward in such a move)
         self.lookahead_ff = False
         #: real time (look-ahead): the model velocity the last write's feed-forward gave the
         #: drives (m/s; None: the last write was not a look-ahead step), that write's issue
