@@ -59,6 +59,8 @@ class FakeStage:
     fail: bool = False
     instant: bool = True  # jump straight to the setpoint (exact tests)
     writes: list[tuple[float, float, float, int]] = field(default_factory=list)
+    #: the feed-forward of each write (mm/s, x and y; zeros when none was passed)
+    velocities: list[tuple[float, float]] = field(default_factory=list)
     _t: float = field(default_factory=time.monotonic)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -91,6 +93,7 @@ class FakeStage:
             self._t = now
             self.control = control
             self.writes.append((now, setpoint_x_mm, setpoint_y_mm, control))
+            self.velocities.append(velocity_mm_s or (0.0, 0.0))
             if control & CONTROL_ALARM_RESET:
                 self.alarm_code = 0
             if control & CONTROL_ENABLE and not control & CONTROL_STOP and not self.alarm_code:

@@ -498,6 +498,13 @@ class SetpointPlanner:
         self.latch_by_s = None
         self.velocity = ZERO4
 
+    def hold(self) -> None:
+        """This cycle repeats the last setpoints without feed-forward (a missed reading): the
+        drives' references stop there, so the next step is the limiter's own from them, not a
+        continuation at the last feed-forward."""
+        self._rt_w = None
+        self._rt_rec = None
+
     def observe_latch(self, latched_s: float, held: bool) -> None:
         """The broadcast latch of the last write: when it went out (monotonic s, 0: it did
         not) and whether it was held back (`latch_by_s`). Call once per cycle before `step`

@@ -50,7 +50,11 @@ class LatchRig:
 
     def __init__(self, tmp_path: Path) -> None:
         stereo = OrientationModel.model_validate(orientation_doc()).to_solver()
-        self.cfg = make_config(tmp_path, initial_mode="point", auto_enable=True)
+        # the rig's stages reach each latched setpoint at once and take no feed-forward
+        # (`effect` velocities zero): the planner's ramp of a drive without the look-ahead
+        # (loop.lookahead_ff false: 400 mm/s², vmax after 0.1 s), the reference is the subject
+        self.cfg = make_config(tmp_path, initial_mode="point", auto_enable=True,
+                               lookahead_ff=False)
         self.u = Update(self.cfg, ("bus0", "bus0", "bus0"), stereo=stereo, orientation_id=1)
         self.t = 100.0
         self.counts = [0, 0, 0]

@@ -24,6 +24,7 @@ from service.commands import (
 )
 from service.controller import Controller
 from service.fake_instrument import FakeInstrument
+from service.motion import FF_HOLD_S
 from service.orientation_schema import ComparatorSpec, ContourSpec, OrientationModel
 from service.store import PointStore, read_points_file
 from solver.photo import Stereo
@@ -54,14 +55,19 @@ def _place(inst: FakeInstrument, stereo: Stereo, x: float, y: float, z: float) -
     inst.right.x_mm, inst.right.y_mm = stereo.right.project(x, y, z)
 
 
-@pytest.fixture
-async def rig(tmp_path: Path) -> AsyncIterator[tuple[Controller, FakeInstrument, Stereo]]:
+@pytest.fixture(params=[True, False], ids=["lookahead", "classic"])
+async def rig(tmp_path: Path, request: pytest.FixtureRequest
+              ) -> AsyncIterator[tuple[Controller, FakeInstrument, Stereo]]:
+    """The controller on the fake instrument, with the limited moves in real time
+    (loop.lookahead_ff, the default) and without (each step the limiter's own, dt capped at
+    the nominal period)."""
     stereo = _stereo()
     inst = FakeInstrument()
     _place(inst, stereo, 460.0, 5.0, 100.0)
     store = PointStore(tmp_path / "s.sqlite")
     oid = store.save_orientation_sync(orientation_doc())
-    cfg = make_config(tmp_path, rate_hz=500.0, initial_mode="point", auto_enable=True)
+    cfg = make_config(tmp_path, rate_hz=500.0, initial_mode="point", auto_enable=True,
+                      lookahead_ff=request.param)
     ctl = Controller(cfg, inst, store, stereo=stereo, orientation_id=oid)
     ctl.start()
     assert await asyncio.to_thread(ctl.wait_ready, TIMEOUT_S)
@@ -123,8 +129,17 @@ async def test_setpoint_steps_bounded_by_vmax(
     vmax = ctl.config.limits.vmax_mm_s
     w = inst.left.writes[n0:]
     steps = [abs(b[2] - a[2]) for a, b in itertools.pairwise(w)]
-    assert max(steps) <= vmax * ctl.period_s * (1 + 1e-9)
-    assert max(steps) > 0.5 * vmax * ctl.period_s  # it did cruise at the limit
+    if not ctl.config.loop.lookahead_ff:
+        assert max(steps) <= vmax * ctl.period_s * (1 + 1e-9)
+        assert max(steps) > 0.5 * vmax * ctl.period_s  # it did cruise at the limit
+        return
+    # in real time each step is the last feed-forward over the time since the last write:
+    # the feed-forward within vmax, it did cruise at the limit, and no step is longer than
+    # vmax for the drives' feed-forward hold (a stalled loop's longest continuation)
+    ff = [abs(v[1]) for v in inst.left.velocities[n0:]]
+    assert max(ff) <= vmax * (1 + 1e-9)
+    assert max(ff) > 0.5 * vmax
+    assert max(steps) <= vmax * FF_HOLD_S * (1 + 1e-9)
 
 
 async def test_contour_mode_travels_to_zc_and_records_zc(
@@ -388,9 +403,20 @@ async def test_a_missed_stage_exchange_holds_the_setpoints(
     assert ctl.snapshot().state == "running"  # one lost exchange is not a lost contact
     step_max = ctl.config.limits.vmax_mm_s * ctl.period_s * (1 + 1e-9)
     t0 = inst.left.writes[n0][0]
-    for st in (inst.left, inst.right):
-        w = [x for x in st.writes if x[0] >= t0]
-        assert all(abs(b[1] - a[1]) <= step_max for a, b in itertools.pairwise(w))
+    if not ctl.config.loop.lookahead_ff:
+        for st in (inst.left, inst.right):
+            w = [x for x in st.writes if x[0] >= t0]
+            assert all(abs(b[1] - a[1]) <= step_max for a, b in itertools.pairwise(w))
+        return
+    # in real time: the held cycle repeats the setpoints (without feed-forward; the left
+    # stage, which got every write, shows the repeat), and the write after it is the limiter's
+    # own step from them, not a continuation of the drives' references at the last
+    # feed-forward (they stopped at the held setpoints)
+    w = [x for x in inst.left.writes if x[0] >= t0]
+    held = [i for i in range(2, len(w) - 1)
+            if w[i][1:3] == w[i - 1][1:3] and w[i - 1][1:3] != w[i - 2][1:3]]
+    assert held, "no held cycle while moving"
+    assert all(abs(w[i + 1][1] - w[i][1]) <= step_max for i in held)
 
 
 def test_next_cycle_start_fixed_rate_resynchronises_after_an_overrun() -> None:

@@ -130,6 +130,7 @@ class Update:
                 # watchdog is the backstop), so consecutive writes never differ by more than
                 # one limiter step
                 st.velocity = (0.0, 0.0, 0.0, 0.0)
+                self.motion.planner.hold()
         else:
             self.motion.hold_actual(st)
         moving = st.state == "running" and not st.braking
