@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import given, note, settings
+from hypothesis import example, given, note, settings
 from hypothesis import strategies as st
 
 from service.controller import Controller
@@ -81,14 +81,15 @@ def _model(q: Quad) -> Vec3:
 
 
 def _simulate(jump: Vec3, base: float, factors: list[float], latch: bool,
-              offsets: list[float], late: list[bool], ff_step: float = FF_STEP
-              ) -> tuple[list[Write], Quad, Quad, bool]:
+              offsets: list[float], late: list[bool], ff_step: float = FF_STEP,
+              failed: frozenset[int] = frozenset()) -> tuple[list[Write], Quad, Quad, bool]:
     """The planner (time-aligned, feed-forward, look-ahead on) at rest on the start for
     REST_CYCLES writes, then the target jumps by `jump` (known mm, mm, m) with the wheels
     still: (every write, the start and target setpoints, reached at rest). Cycle k comes
     base·factors[k] after the last; under the latch write k's latch goes out offsets[k] after
     its issue (+ 5 ms if late[k]; at the latest before the next cycle's collect) and is held
-    back, as the controller does, when that is past its `latch_by_s`. The oracle's
+    back, as the controller does, when that is past its `latch_by_s`; the latches of the
+    writes in `failed` fail (reported as not sent, not held). The oracle's
     bookkeeping (the smoothed interval and latch offset, the reference of each write) is the
     documented contract, kept here independently."""
     known = _centre_known()
@@ -143,7 +144,7 @@ def _simulate(jump: Vec3, base: float, factors: list[float], latch: bool,
                      + (0.005 if late[k % len(late)] else 0.0), nxt)
             if w.latch_by is not None and at > w.latch_by:
                 w.held = True  # the controller's `_then_latch`: too late, held back
-            else:
+            elif k not in failed:  # (a failed latch: not sent, not held, `latched_s` 0)
                 w.latched = at
         writes.append(w)
         if k >= REST_CYCLES and out == target and w.ff == ZERO4 and safety.at_rest:
@@ -239,6 +240,8 @@ def _check_run(writes: list[Write], start: Quad, target: Quad, reached: bool,
                 assert w.latch_by == pytest.approx(w.expect_latch + LATCH_LATE_S, abs=1e-12)
     last = writes[-1]
     assert last.out == target and last.ff == ZERO4
+    if max(abs(a - b) for a, b in zip(start, target, strict=True)) > 1.0:
+        assert sum(1 for w in writes if any(w.ff)) >= 5  # a move fed forward
     return worst
 
 
@@ -255,6 +258,8 @@ FF_UP_TOL = 0.15
 
 @settings(max_examples=35, deadline=None)
 @given(jump=jump_st, base=base_st, factors=factors_st)
+@example(jump=(-20.3, 6.5, 47.2), base=0.03, factors=[0.5, 1.5, 1.0, 1.4, 0.6])
+@example(jump=(40.0, -40.0, -50.0), base=0.01, factors=[1.5, 0.5, 0.5, 1.5, 0.9])
 def test_a_limited_move_continues_the_drives_references_in_jittered_real_time(
         jump: Vec3, base: float, factors: list[float]) -> None:
     """Without the latch: each write is the last write's model point moved on at its
@@ -271,6 +276,10 @@ def test_a_limited_move_continues_the_drives_references_in_jittered_real_time(
 
 @settings(max_examples=35, deadline=None)
 @given(jump=jump_st, base=base_st, factors=factors_st, offsets=offsets_st, late=late_st)
+@example(jump=(-20.3, 6.5, 47.2), base=0.03, factors=[0.5, 1.5, 1.0, 1.4, 0.6],
+         offsets=[0.002, 0.011, 0.006], late=[False, False, True, False])
+@example(jump=(40.0, -40.0, -50.0), base=0.04, factors=[1.5, 0.5, 0.5, 1.5, 0.9],
+         offsets=[0.001, 0.012], late=[True, False, False])
 def test_under_the_latch_a_limited_move_continues_from_the_last_latch(
         jump: Vec3, base: float, factors: list[float], offsets: list[float],
         late: list[bool]) -> None:
@@ -321,6 +330,32 @@ def test_a_held_latch_is_continued_from_the_last_latched_write() -> None:
     assert nxt.reference is writes[11] and nxt.latch_by is None
     assert nxt.since == pytest.approx(nxt.expect_latch - writes[11].latched)
     assert writes[14].latch_by is not None  # latching resumes
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14: after a failed latch the next look-ahead "
+                   "write advances the unlatched write's point over the time since the latch "
+                   "before it: one interval's travel ahead of the stages' references")
+def test_after_a_failed_latch_the_next_write_continues_the_stages_references() -> None:
+    """The latch of write 11 fails (`_send_latch` raises: the controller reports latched_s 0,
+    not held). The stages follow write 10 (the last latched) extrapolated at its
+    feed-forward, or, had the broadcast reached them after all, write 11 from its expected
+    latch: write 12 should continue one of these (within the feed-forward step over one
+    interval, 0.1 mm). It lands ~0.5 mm ahead of both at ~18 mm/s with 25 ms cycles: the
+    planner keeps the last latch instant (write 10's) but advances from write 11's state
+    (`observe_latch(0.0, False)` drops `_rt_applied`, no `_rt_held`), so `since` counts two
+    intervals from a point already one interval on."""
+    writes, _, _, _ = _simulate((15.0, -10.0, 30.0), 0.025, [1.0], True, [0.005], [False],
+                                failed=frozenset({11}))
+    w10, w11, w12 = writes[10], writes[11], writes[12]
+    assert w10.latched > 0.0 and w11.latched == 0.0 and not w11.held
+    assert max(abs(f) for f in w11.ff) > 10.0  # mid-move
+    exp12 = w12.expect_latch
+    exp11 = w11.t_issue + (exp12 - w12.t_issue)  # (a constant offset: the same)
+    from_10 = max(abs(w12.out[i] - (w10.out[i] + w10.ff[i] * (exp12 - w10.latched)))
+                  for i in range(4))
+    from_11 = max(abs(w12.out[i] - (w11.out[i] + w11.ff[i] * (exp12 - exp11)))
+                  for i in range(4))
+    assert min(from_10, from_11) <= 0.1, (from_10, from_11)
 
 
 # ---------------------------------------------------------------- CoordinatedLimiter.advance
