@@ -358,6 +358,47 @@ def test_after_a_failed_latch_the_next_write_continues_the_stages_references() -
     assert min(from_10, from_11) <= 0.1, (from_10, from_11)
 
 
+@pytest.mark.xfail(strict=True, reason="issue 14: a cycle that repeats the last setpoints "
+                   "without feed-forward (a missed read, service/cycle/update.py) leaves the "
+                   "look-ahead's committed velocity: the next write advances two intervals")
+def test_after_a_repeated_write_the_next_differs_by_at_most_one_limiter_step() -> None:
+    """Without the latch, a cycle whose encoder read is missed does not call the planner:
+    the update writes the last setpoints again with zero feed-forward (the drives' references
+    stand on them), so "consecutive writes never differ by more than one limiter step"
+    (update.py). The next look-ahead write advances the last point at the last feed-forward
+    for the real time since the last `step` (two intervals): at ~40 mm/s, 30 ms cycles, 2.4 mm
+    from the repeated setpoints, twice vmax·dt."""
+    known = _centre_known()
+    safety = StageSafety(AXIS_LIMITS, _targets(known))  # type: ignore[arg-type]
+    al = TimeAligner(True, True, 0.02)
+    al.feed_forward = True
+    planner = SetpointPlanner(AXIS_LIMITS, al)
+    planner.lookahead_ff = True
+    planner.ff_step_mm_s = 8.0  # (to vmax sooner)
+    new = (known[0] + 40.0, known[1] - 40.0, known[2] - 50.0)
+    sol = MODE.step(STEREO, new)
+    target = (sol.xl_mm, sol.yl_mm, sol.xr_mm, sol.yr_mm)
+    dt = 0.03
+    repeated: Quad | None = None
+    skipped = False
+    for k in range(1, 400):
+        t = 1.0 + k * dt
+        al.period_s = planner.period_s = dt
+        al.rates.update(t, (0, 0, 0))
+        al.schedule.observe(0.006, 0.014)
+        if not skipped and max(abs(f) for f in planner.velocity) >= 35.0:
+            skipped = True  # this cycle's read is missed: the last setpoints are repeated
+            continue
+        out = planner.step(safety, "point", MODE, STEREO, new, GEAR, sol, target, t,
+                           t + 0.002, dt, BOUNDS)  # type: ignore[arg-type]
+        if skipped:
+            break
+        repeated = out
+    assert skipped and repeated is not None
+    vmax_dt = AXIS_LIMITS[0].vmax_mm_s * dt
+    assert max(abs(a - b) for a, b in zip(out, repeated, strict=True)) <= vmax_dt * 1.000001
+
+
 # ---------------------------------------------------------------- CoordinatedLimiter.advance
 LIMITS4 = tuple(AxisLimits(-120.0, 120.0, 40.0, 400.0) for _ in range(4))
 
