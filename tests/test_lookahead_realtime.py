@@ -120,7 +120,8 @@ def _simulate(jump: Vec3, base: float, factors: list[float], latch: bool,
             planner.observe_latch(w.latched, w.held)
             if w.latched > 0.0:
                 o = w.latched - w.t_issue
-                off = o if off <= 0.0 else off + TYPICAL_ALPHA * (o - off)
+                if 0.0 < o < FF_HOLD_S:  # (a latch offset the planner believes)
+                    off = o if off <= 0.0 else off + TYPICAL_ALPHA * (o - off)
                 last_latched = w
         if writes:
             since = t_issue - writes[-1].t_issue
