@@ -201,14 +201,15 @@ class LimitsConfig(BaseModel):
     #: retired 25 cycles were at the TCP default 250 Hz, below the default comm-loss trip
     #: (docs/service.md, "Supervision")
     following_error_ms: float = Field(default=200.0, gt=0, le=60_000)
-    #: a limited move with `loop.lookahead_ff`: the largest change of a stage's feed-forward
-    #: velocity from one write to the next (mm/s), so its accelerations are at most this over
-    #: the interval between writes (and amax). A drive follows a step of its velocity
-    #: reference linearly, without reaching its torque limit, up to about its torque-limited
-    #: acceleration / (2π · speed-loop bandwidth): 500 mm/s² / (2π · 40 Hz) = 2 mm/s for the
-    #: simulated ds-stage. Beyond it the axes that move most saturate first and the stages
-    #: leave the model point (docs/PERFORMANCE.md, issue 14). At 250 Hz amax bounds alone;
-    #: on a 35 Hz RTU bus a move accelerates at ~70 mm/s²
+    #: a limited move with `loop.lookahead_ff`: the change of a stage's feed-forward velocity from
+    #: one write to the next it is planned for (mm/s): it speeds up by at most this per write and
+    #: brakes on a schedule of the same rate (at most amax either way; the discrete braking steps
+    #: and the last write's drop to zero come out up to a few mm/s above it). A drive follows a
+    #: step of its velocity reference linearly, without reaching its torque limit, up to about its
+    #: torque-limited acceleration / (2π · speed-loop bandwidth): 500 mm/s² / (2π · 40 Hz) = 2 mm/s
+    #: for the simulated ds-stage. Beyond it the axes that move most saturate first and the stages
+    #: leave the model point (docs/PERFORMANCE.md, issue 14). At 250 Hz amax bounds alone; on a 35
+    #: Hz RTU bus a move accelerates at ~70 mm/s²
     ff_step_mm_s: float = Field(default=2.0, gt=0, le=10_000)
     axes: AxesLimits = Field(default_factory=AxesLimits)
     # precision bound: the largest ground displacement (m) per 1 um of error in one known stage

@@ -427,11 +427,11 @@ class SetpointPlanner:
       references by the instant it takes effect (`CoordinatedLimiter.advance`; under the latch
       counted from the last latch, `observe_latch`), its feed-forward the velocity onto the
       limiter's next step over the expected interval (`CoordinatedLimiter.peek`), planned so
-      that no feed-forward changes by more than `ff_step_mm_s` per write; a latch too late
-      for such a write is held back (`latch_by_s`) and the next continues from the last one
-      latched. So the references are continuous whatever the cycle's length, and each velocity
-      step stays within what the drive follows linearly (docs/PERFORMANCE.md, issue 14,
-      seventh pass).
+      that the feed-forward speeds up by at most `ff_step_mm_s` per write and brakes on a
+      schedule of that rate; a latch too late for such a write (or failed) is held back
+      (`latch_by_s`) and the next continues from the last one latched. So the references are
+      continuous whatever the cycle's length, and the velocity steps stay near what the drive
+      follows linearly (docs/PERFORMANCE.md, issue 14, seventh pass).
     Elsewhere (parallax, comparator, no model point, or the last setpoints not one stereo point)
     the time-aligned targets go through the per-axis limiter. The per-axis limiter's state is
     kept on what is written, so either can take over.
@@ -507,8 +507,8 @@ class SetpointPlanner:
 
     def observe_latch(self, latched_s: float, held: bool) -> None:
         """The broadcast latch of the last write: when it went out (monotonic s, 0: it did
-        not) and whether it was held back (`latch_by_s`). Call once per cycle before `step`
-        (the collected exchanges are the last write's)."""
+        not: held back (`held`, `latch_by_s`) or failed) and whether it was held back. Call
+        once per cycle before `step` (the collected exchanges are the last write's)."""
         rec, self._rt_rec = self._rt_rec, None
         self._rt_held = False
         self.latch_by_s = None
@@ -519,10 +519,10 @@ class SetpointPlanner:
                     self._latch_off_s + TYPICAL_ALPHA * (off - self._latch_off_s))
             self._latched_s = latched_s
             self._rt_applied = rec
-        elif held and self._rt_applied is not None:
-            self._rt_held = True  # the stages follow the write before: continue from it
-        else:
-            self._rt_applied = None
+        elif self._rt_applied is not None:
+            # held back, or failed (a broadcast has no answer: counted as not applied): the
+            # stages follow the last latched write, and the next step continues from it
+            self._rt_held = True
         self._issue_s = 0.0
 
     def _interval_s(self, t_issue_s: float, dt_s: float) -> tuple[float, float]:
@@ -653,8 +653,8 @@ class SetpointPlanner:
                                         strict=True):
                 ax.position_mm, ax.velocity_mm_s = q_mm, v_mm_s
         limited = look and (lead is None or self._beyond_vmax(stereo, coord.point_m, lead))
-        # a limited move plans its accelerations so that no feed-forward changes by more than
-        # `ff_step_mm_s` from one write to the next (slowing down harder only if it must)
+        # a limited move plans its accelerations for feed-forward steps of `ff_step_mm_s` from
+        # one write to the next (slowing down harder only if it must)
         step_s = expect_s or dt_s
         coord.plan_mm_s2 = (tuple(min(lim.amax_mm_s2, self.ff_step_mm_s / step_s)
                                   for lim in self.limits)  # type: ignore[assignment]

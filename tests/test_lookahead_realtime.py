@@ -333,18 +333,13 @@ def test_a_held_latch_is_continued_from_the_last_latched_write() -> None:
     assert writes[14].latch_by is not None  # latching resumes
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14: after a failed latch the next look-ahead "
-                   "write advances the unlatched write's point over the time since the latch "
-                   "before it: one interval's travel ahead of the stages' references")
 def test_after_a_failed_latch_the_next_write_continues_the_stages_references() -> None:
     """The latch of write 11 fails (`_send_latch` raises: the controller reports latched_s 0,
     not held). The stages follow write 10 (the last latched) extrapolated at its
     feed-forward, or, had the broadcast reached them after all, write 11 from its expected
-    latch: write 12 should continue one of these (within the feed-forward step over one
-    interval, 0.1 mm). It lands ~0.5 mm ahead of both at ~18 mm/s with 25 ms cycles: the
-    planner keeps the last latch instant (write 10's) but advances from write 11's state
-    (`observe_latch(0.0, False)` drops `_rt_applied`, no `_rt_held`), so `since` counts two
-    intervals from a point already one interval on."""
+    latch: write 12 continues one of these (within the feed-forward step over one interval,
+    0.1 mm). (It once landed ~0.5 mm ahead of both at ~18 mm/s with 25 ms cycles: the planner
+    kept write 10's latch instant but advanced from write 11's state.)"""
     writes, _, _, _ = _simulate((15.0, -10.0, 30.0), 0.025, [1.0], True, [0.005], [False],
                                 failed=frozenset({11}))
     w10, w11, w12 = writes[10], writes[11], writes[12]
@@ -359,16 +354,13 @@ def test_after_a_failed_latch_the_next_write_continues_the_stages_references() -
     assert min(from_10, from_11) <= 0.1, (from_10, from_11)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14: a cycle that repeats the last setpoints "
-                   "without feed-forward (a missed read, service/cycle/update.py) leaves the "
-                   "look-ahead's committed velocity: the next write advances two intervals")
 def test_after_a_repeated_write_the_next_differs_by_at_most_one_limiter_step() -> None:
     """Without the latch, a cycle whose encoder read is missed does not call the planner:
     the update writes the last setpoints again with zero feed-forward (the drives' references
     stand on them), so "consecutive writes never differ by more than one limiter step"
-    (update.py). The next look-ahead write advances the last point at the last feed-forward
-    for the real time since the last `step` (two intervals): at ~40 mm/s, 30 ms cycles, 2.4 mm
-    from the repeated setpoints, twice vmax·dt."""
+    (update.py), which tells the planner (`hold`): the next write is the limiter's own step
+    from the repeated setpoints. (Without `hold` it advanced the last point at the last
+    feed-forward over two intervals: at ~40 mm/s, 30 ms cycles, 2.4 mm, twice vmax·dt.)"""
     known = _centre_known()
     safety = StageSafety(AXIS_LIMITS, _targets(known))  # type: ignore[arg-type]
     al = TimeAligner(True, True, 0.02)
@@ -389,6 +381,7 @@ def test_after_a_repeated_write_the_next_differs_by_at_most_one_limiter_step() -
         al.schedule.observe(0.006, 0.014)
         if not skipped and max(abs(f) for f in planner.velocity) >= 35.0:
             skipped = True  # this cycle's read is missed: the last setpoints are repeated
+            planner.hold()  # (service/cycle/update.py: the drives' references stop there)
             continue
         out = planner.step(safety, "point", MODE, STEREO, new, GEAR, sol, target, t,
                            t + 0.002, dt, BOUNDS)  # type: ignore[arg-type]
