@@ -623,6 +623,8 @@ class SetpointPlanner:
         if coord is None or coord.stereo is not stereo:
             coord = self._coord = CoordinatedLimiter(stereo, self.limits, target)
             self._own = None
+            self._rt_w = self._rt_applied = None  # (the records are of the old orientation)
+            self._rt_held = False
         self._coord_reached = False
         if self._own is None:
             # continue from what was written (by the per-axis limiter, or at a start)
@@ -720,8 +722,9 @@ class SetpointPlanner:
         if self._rt_w is not None and advanced is not None:
             self._rt_rec = _RtRecord(coord.point_m, coord.velocity_m_s, outq,
                                      coord.velocities_mm_s, self._rt_w)
-            if (self.aligner.schedule.latch and self._latch_off_s > 0.0 and not held
-                    and self._rt_applied is not None):
+            moving = any(self._rt_w) or any(committed or ())
+            if (moving and self.aligner.schedule.latch and self._latch_off_s > 0.0
+                    and not held and self._rt_applied is not None):
                 self.latch_by_s = self._issue_s + self._latch_off_s + LATCH_LATE_S
         self._write_into(safety, outq, since_s if advanced is not None else dt_s)
         return outq, ff
