@@ -307,7 +307,10 @@ def run_daemon(sim: SimProcess, directory: Path, layout: str, time_align: bool, 
             time.sleep(window_s)
             t1 = _sim_now(sim)
             _set_op(sim, "wheel_x", HOLD)
-            rows[f"{v:g} mm/s"] = (summarise(_window(sim, t0, t1))
+            win = _window(sim, t0, t1)
+            if dump is not None:
+                _dump(dump.with_name(f"{dump.stem}-{v:g}mm_s.json"), sim, win, t0, t1, seq0)
+            rows[f"{v:g} mm/s"] = (summarise(win)
                                    | write_skew_ms(sim, seq0, t0, t1) | _state(rig))
             sign = -sign
             time.sleep(SETTLE_S)
@@ -353,9 +356,7 @@ def run_daemon(sim: SimProcess, directory: Path, layout: str, time_align: bool, 
         refused = str(rig.status().get("solver_error", ""))
         win = _window(sim, t0, t1)
         if dump is not None:  # the step's samples and writes, for a closer look
-            dump.write_text(json.dumps({"probe": win, "t0_s": t0, "t1_s": t1,
-                                        "writes": [w for w in sim.control.writes(since=seq0)
-                                                   if t0 <= w["t_s"] <= t1]}))
+            _dump(dump, sim, win, t0, t1, seq0)
         step = summarise(win, lag=False) | {
             "duration_s": t1 - t0, "travel_mm": travel, "at_rest": rest} | _state(rig)
         if travel < 0.9 * STEP_MM and step["state"] == "running":
@@ -437,6 +438,14 @@ def run(layouts: Sequence[str] = LAYOUTS, quick: bool = False, smoke: bool = Fal
                           flush=True)
             out["layouts"][layout] = res
     return out
+
+
+def _dump(path: Path, sim: SimProcess, win: dict[str, list[float]], t0: float, t1: float,
+          seq0: int) -> None:
+    """A window's probe samples and the simulator's writes in it, as JSON."""
+    path.write_text(json.dumps({"probe": win, "t0_s": t0, "t1_s": t1,
+                                "writes": [w for w in sim.control.writes(since=seq0)
+                                           if t0 <= w["t_s"] <= t1]}))
 
 
 def _dump_path(dump_dir: Path | None, layout: str, variant: str) -> Path | None:
@@ -962,8 +971,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                          "axis' a_max; 0: the simulator's 500), live and in the models; the "
                          "daemon's limits.amax_mm_s2 stays as configured (400)")
     ap.add_argument("--dump-step", default="",
-                    help="a directory: each daemon's 60 mm step as JSON (the probe's samples "
-                         "and the simulator's write log)")
+                    help="a directory: each daemon's speed rows and 60 mm step as JSON (the "
+                         "probe's samples and the simulator's write log)")
     ap.add_argument("--jitter-ms", type=float, default=0.5,
                     help="with --model-step: the device turnaround's and compute's jitter")
     ap.add_argument("--turnaround-ms", type=float, default=0.5,
