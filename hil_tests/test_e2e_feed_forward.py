@@ -47,7 +47,15 @@ def test_feed_forward_velocities_while_moving_zero_at_rest_one_point(tmp_path: P
         vel = [w for w in writes if w["field"] == "velocity_x"]
         assert {w["device"] for w in vel} == {"left", "right"}
         moving = [w["eng"] for w in vel if w["device"] == "left" and w["eng"] != 0.0]
-        assert moving and all(v > 0.0 for v in moving)  # the wheel turned one way
+        # the wheel turned one way; once it stopped, the stages may come back onto its point
+        # (time alignment had predicted past it, by at most the wheel's 3 mm/s over a
+        # horizon of at most two 10 ms cycles: 60 µm): that limited move has its own
+        # feed-forward (loop.lookahead_ff), backwards, planned at 2 mm/s per write
+        # (200 mm/s² at 100 Hz): at most sqrt(200 · 0.06) ≈ 3.5 mm/s
+        last_fwd = max(i for i, v in enumerate(moving) if v > 0.0)
+        assert all(v > 0.0 for v in moving[:last_fwd + 1])
+        back = moving[last_fwd + 1:]
+        assert all(-4.0 < v < 0.0 for v in back), back
         assert max(moving) < 40.0  # within vmax
         # the last writes (the wheels still): no feed-forward, and every velocity write is
         # followed by a setpoint write of the same stage

@@ -79,7 +79,12 @@ def access(world: World, model: DeviceModel, transport: str, fc23: bool, fc: int
         writing = set_values is not None
         code = model.check_access(fc, address, count, writing)
         if code is None and writing:
-            code = model.write(fc, address, [int(v) for v in set_values or []], world.time_s,
+            # the write takes effect at its arrival, not at the last physics step before it:
+            # a drive's servo cycle is far below the 1 ms step, and a setpoint stamped up to
+            # 1 ms early moved its feed-forward reference on by up to 1 ms of travel (40 µm at
+            # 40 mm/s), each stage by its own phase against the step grid (docs/simulator.md)
+            code = model.write(fc, address, [int(v) for v in set_values or []],
+                               max(world.wall_s(), world.time_s),
                                transport=transport, log=world.log_write)
         if code is not None:
             return ExcCodes(code)
