@@ -621,9 +621,6 @@ FRAMES = {"enc": (8, 19), "fc23": (19, 19), "fc16v": (17, 8),
           "fc23ff": (27, 19), "latch": (11, 0)}
 
 
-_DBG: list | None = None
-
-
 def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float = 3.0,
                     seed: int = 1, jitter_s: float = 0.0005, turnaround_s: float = 0.0005,
                     step_mm: float = 0.0, latch: bool = False, linear_drive_s: float = 0.0,
@@ -772,10 +769,6 @@ def closed_loop_row(layout: str, speed_mm_s: float, variant: str, seconds: float
         now = i * step
         while j < len(events) and events[j][0] <= now:
             _, k, sp, v = events[j]
-            if _DBG is not None:
-                osp, ov, ota = drive[k]
-                _DBG.append((k, events[j][0],
-                             osp + ov * min(events[j][0] - ota, FF_HOLD_S) - sp, v - ov, sp, v))
             drive[k] = [sp, v, events[j][0]]
             j += 1
         for k in range(4):

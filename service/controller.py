@@ -69,6 +69,7 @@ from service.devices import (
     StageSample,
 )
 from service.features import SaveFeature
+from service.motion import TYPICAL_ALPHA
 from service.precision import snapshot_precision
 from service.snapshot import LoopStats, ModelPoint, RecordingState, Snapshot, StageCoords
 from service.store import PointStore
@@ -108,8 +109,6 @@ def next_cycle_start(next_t: float, start: float, end: float, period_s: float,
     return end, True
 
 
-#: Smoothing of the free-running loop's typical period (`cycle_dt`), per cycle.
-TYPICAL_PERIOD_ALPHA = 0.05
 
 
 def cycle_dt(elapsed_s: float, typical_s: float, period_s: float, free_running: bool,
@@ -124,7 +123,7 @@ def cycle_dt(elapsed_s: float, typical_s: float, period_s: float, free_running: 
     gets no larger step than a typical one."""
     if not free_running:
         return min(elapsed_s, period_s), typical_s
-    typical_s += TYPICAL_PERIOD_ALPHA * (min(max(elapsed_s, period_s), max_free_s) - typical_s)
+    typical_s += TYPICAL_ALPHA * (min(max(elapsed_s, period_s), max_free_s) - typical_s)
     return min(elapsed_s, typical_s), typical_s
 
 

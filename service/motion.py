@@ -325,8 +325,8 @@ class TimeAligner:
 #: setpoint took effect (docs/simulator.md, `velocity_x`); the following error's reference
 #: and the look-ahead's real-time step count on it.
 FF_HOLD_S = 0.1
-#: Smoothing of the expected interval between writes (per write; the controller's typical
-#: period uses the same).
+#: Smoothing of a typical interval, per sample: the controller's typical period
+#: (`service.controller.cycle_dt`), the expected interval between writes and latch offset.
 TYPICAL_ALPHA = 0.05
 
 #: A look-ahead write's latch later than expected by more than this is held back (s): at
