@@ -654,7 +654,11 @@ class SetpointPlanner:
             for ax, q_mm, v_mm_s in zip(safety.axes, rec.setpoints_mm, rec.velocities_mm_s,
                                         strict=True):
                 ax.position_mm, ax.velocity_mm_s = q_mm, v_mm_s
-        limited = look and (lead is None or self._beyond_vmax(stereo, coord.point_m, lead))
+        # a limited move: the wheels stand still (no lead: none is predicted then), or a jump
+        # of the counts read as one huge rate; not a lead missing for another reason (a
+        # stateful mode is never predicted, the wheels may turn: its steps are the limiter's)
+        limited = look and (not self.aligner.rates.moving if lead is None
+                            else self._beyond_vmax(stereo, coord.point_m, lead))
         # a limited move plans its accelerations for feed-forward steps of `ff_step_mm_s` from
         # one write to the next (slowing down harder only if it must)
         step_s = expect_s or dt_s

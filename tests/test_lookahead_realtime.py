@@ -628,3 +628,36 @@ def test_a_late_latch_is_held_back_counted_and_reported_and_an_early_one_sent(
         assert ctl._stats.latches_held == 1 and ctl._stats.latches == 3
     finally:
         store.close()
+
+
+# ---------------------------------------------------------------- not a limited move
+def test_a_stateful_mode_with_the_wheels_turning_is_not_run_as_a_limited_move() -> None:
+    """The profile mode is never predicted (no lead), but its wheels turn: its steps are the
+    limiter's own (each within vmax·dt), not a real-time continuation over the real interval.
+    (The e2e profile handover saw a 0.21 mm step at 250 Hz, beyond vmax·dt = 0.16 mm, when the
+    missing lead was read as "the wheels stand still".) Intervals here are 1.5 dt."""
+    known = _centre_known()
+    safety = StageSafety(AXIS_LIMITS, _targets(known))  # type: ignore[arg-type]
+    al = TimeAligner(True, False, 0.0)
+    al.feed_forward = True
+    planner = SetpointPlanner(AXIS_LIMITS, al)
+    planner.lookahead_ff = True
+    planner.ff_step_mm_s = 2.0
+    dt = 0.004
+    prev = safety.setpoints_mm
+    counts = 0
+    for k in range(1, 200):
+        t = 1.0 + k * 1.5 * dt
+        counts += 300  # 0.3 mm of the left image per 6 ms: 50 mm/s, the limiter at vmax
+        al.period_s = planner.period_s = 1.5 * dt
+        al.rates.update(t, (counts, 0, 0))
+        assert al.rates.moving or k == 1
+        now = (known[0] + counts * 0.001, known[1], known[2])
+        sol = MODE.step(STEREO, now)
+        target = (sol.xl_mm, sol.yl_mm, sol.xr_mm, sol.yr_mm)
+        out = planner.step(safety, "profile", MODE, STEREO, now, GEAR, sol, target, t,
+                           t + 0.001, dt, BOUNDS)  # type: ignore[arg-type]
+        for i, lim in enumerate(AXIS_LIMITS):
+            assert abs(out[i] - prev[i]) <= lim.vmax_mm_s * dt * (1.0 + 1e-9), (k, i)
+        assert planner.latch_by_s is None
+        prev = out
